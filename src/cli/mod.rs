@@ -1,0 +1,4 @@
+//! Implementations of the `cannula` subcommands; `src/main.rs` only parses and dispatches.
+
+pub mod kin;
+pub mod sim;

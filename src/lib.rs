@@ -1,0 +1,19 @@
+//! `cannula`: the real-time actuation controller for a concentric-tube ("active cannula") robot.
+//!
+//! Layout, one module per concern:
+//! - [`config`]: the robot description (TOML), validated with errors that name the key.
+//! - [`kinematics`]: the paper's energy model for n tubes, equilibrium, forward and inverse
+//!   kinematics, Jacobian, strain and elastic-stability limits. Pure functions, no I/O.
+//! - [`can`]: the frame-level bus and its backends (SocketCAN, in-process, UDP multicast).
+//! - [`canopen`]: CiA 301 master and slave protocol logic, sans-IO.
+//! - [`cia402`]: the CiA 402 drive profile (state machine, modes, axis units), sans-IO.
+//! - [`sim`]: simulated CiA 402 drives for tests and the built-in simulator.
+//! - [`cli`]: the subcommands' implementations behind the thin `cannula` binary.
+
+pub mod can;
+pub mod canopen;
+pub mod cia402;
+pub mod cli;
+pub mod config;
+pub mod kinematics;
+pub mod sim;
