@@ -15,5 +15,6 @@ pub mod canopen;
 pub mod cia402;
 pub mod cli;
 pub mod config;
+pub mod control;
 pub mod kinematics;
 pub mod sim;

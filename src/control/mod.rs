@@ -1,0 +1,3 @@
+//! The control loop: the fixed-rate thread and its timing ([`rt`]).
+
+pub mod rt;
