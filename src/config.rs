@@ -1,1 +1,473 @@
-//! Robot description (TOML).
+//! The robot description, read from TOML and validated.
+//!
+//! Every physical key carries its unit in its name (`outer_diameter_mm`, `youngs_modulus_gpa`,
+//! ...). Loading checks every rule the kinematics relies on and names the key path and the rule
+//! in the error (`tubes[1].outer_diameter_mm: ...`). A pre-curvature above eq. 3's bound is only
+//! a warning here (a real tube may already be bent that far); `cannula kin check` fails on it.
+//!
+//! `Config` is a plain struct: other sections (`[bus]`, `[[axes]]`, ...) are added as fields, each
+//! with its own `validate_*` function called from [`Config::validate`].
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::kinematics::safety::straightening_curvature_bound;
+use crate::kinematics::MAX_TUBES;
+
+/// The whole robot description.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// The tubes, innermost (longest) first.
+    pub tubes: Vec<TubeConfig>,
+    /// Solver settings of the kinematic model.
+    #[serde(default)]
+    pub model: ModelConfig,
+}
+
+/// One pre-curved tube (or solid wire, `inner_diameter_mm = 0`) and its extension stage limits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TubeConfig {
+    /// Optional label used in messages and tables.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    pub outer_diameter_mm: f64,
+    pub inner_diameter_mm: f64,
+    /// Straight transmission length, from the stage to the start of the curved part.
+    pub straight_length_mm: f64,
+    /// Length of the pre-curved distal part.
+    pub curved_length_mm: f64,
+    /// Constant pre-curvature of the curved part (1/mm, 0 for a straight tube).
+    pub precurvature_per_mm: f64,
+    pub youngs_modulus_gpa: f64,
+    pub poisson_ratio: f64,
+    /// Recoverable strain of the material (nitinol: about 0.08).
+    pub strain_limit: f64,
+    /// Extension travel: the tube base position `beta` (mm, `<= 0`, front plate at 0).
+    pub extension_min_mm: f64,
+    pub extension_max_mm: f64,
+}
+
+/// Solver settings (`[model]`); every key has a default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Newton stops when the largest angle step is below this (rad).
+    pub equilibrium_tolerance_rad: f64,
+    /// Newton gives up (an error) after this many iterations.
+    pub equilibrium_max_iterations: u32,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            equilibrium_tolerance_rad: 1e-11,
+            equilibrium_max_iterations: 60,
+        }
+    }
+}
+
+const TUBE_KEYS: &[&str] = &[
+    "name",
+    "outer_diameter_mm",
+    "inner_diameter_mm",
+    "straight_length_mm",
+    "curved_length_mm",
+    "precurvature_per_mm",
+    "youngs_modulus_gpa",
+    "poisson_ratio",
+    "strain_limit",
+    "extension_min_mm",
+    "extension_max_mm",
+];
+
+const MODEL_KEYS: &[&str] = &["equilibrium_tolerance_rad", "equilibrium_max_iterations"];
+
+/// Why a configuration was rejected.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("config is not valid TOML for this schema: {message}")]
+    Parse { message: String },
+    #[error("unknown key `{key}`: {hint}")]
+    UnknownKey { key: String, hint: String },
+    #[error("`{key}`: {rule}")]
+    Invalid { key: String, rule: String },
+}
+
+/// A rule that a loaded configuration breaks without being unusable.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Warning {
+    pub key: String,
+    pub message: String,
+}
+
+impl fmt::Display for Warning {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "`{}`: {}", self.key, self.message)
+    }
+}
+
+impl Config {
+    /// Reads and validates a TOML file.
+    pub fn load(path: impl AsRef<Path>) -> Result<(Config, Vec<Warning>), ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text)
+    }
+
+    /// Parses and validates TOML text.
+    pub fn from_toml_str(text: &str) -> Result<(Config, Vec<Warning>), ConfigError> {
+        let value: toml::Table = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            message: e.to_string(),
+        })?;
+        check_known_keys(&value)?;
+        let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            message: e.to_string(),
+        })?;
+        let warnings = config.validate()?;
+        Ok((config, warnings))
+    }
+
+    /// Checks every section; returns the warnings of a usable configuration.
+    pub fn validate(&self) -> Result<Vec<Warning>, ConfigError> {
+        let mut warnings = validate_tubes(&self.tubes)?;
+        warnings.extend(validate_model(&self.model)?);
+        Ok(warnings)
+    }
+}
+
+/// Unknown keys in `[[tubes]]` and `[model]` get a hint about units before serde sees them.
+fn check_known_keys(root: &toml::Table) -> Result<(), ConfigError> {
+    if let Some(toml::Value::Array(tubes)) = root.get("tubes") {
+        for (i, tube) in tubes.iter().enumerate() {
+            if let toml::Value::Table(t) = tube {
+                for key in t.keys() {
+                    if !TUBE_KEYS.contains(&key.as_str()) {
+                        return Err(unknown_key(format!("tubes[{i}].{key}"), key, TUBE_KEYS));
+                    }
+                }
+            }
+        }
+    }
+    if let Some(toml::Value::Table(t)) = root.get("model") {
+        for key in t.keys() {
+            if !MODEL_KEYS.contains(&key.as_str()) {
+                return Err(unknown_key(format!("model.{key}"), key, MODEL_KEYS));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn unknown_key(path: String, key: &str, known: &[&str]) -> ConfigError {
+    let with_unit = known
+        .iter()
+        .find(|k| k.len() > key.len() && k.starts_with(key) && k[key.len()..].starts_with('_'));
+    let hint = match with_unit {
+        Some(k) => {
+            let what = if k.ends_with("_mm") {
+                "lengths need a unit"
+            } else {
+                "keys carry their unit"
+            };
+            format!("{what}: {k}")
+        }
+        None => format!("expected one of {}", known.join(", ")),
+    };
+    ConfigError::UnknownKey { key: path, hint }
+}
+
+fn invalid(key: String, rule: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key,
+        rule: rule.into(),
+    }
+}
+
+fn require(
+    ok: bool,
+    key: impl FnOnce() -> String,
+    rule: impl FnOnce() -> String,
+) -> Result<(), ConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(key(), rule()))
+    }
+}
+
+/// The rules of the `[[tubes]]` section: counts, positive sizes, nesting, a feasible travel set.
+pub fn validate_tubes(tubes: &[TubeConfig]) -> Result<Vec<Warning>, ConfigError> {
+    let mut warnings = Vec::new();
+    if tubes.is_empty() || tubes.len() > MAX_TUBES {
+        return Err(invalid(
+            "tubes".into(),
+            format!(
+                "between 1 and {MAX_TUBES} tubes are needed, found {}",
+                tubes.len()
+            ),
+        ));
+    }
+    for (i, t) in tubes.iter().enumerate() {
+        let key = |k: &str| format!("tubes[{i}].{k}");
+        let fields = [
+            ("outer_diameter_mm", t.outer_diameter_mm),
+            ("inner_diameter_mm", t.inner_diameter_mm),
+            ("straight_length_mm", t.straight_length_mm),
+            ("curved_length_mm", t.curved_length_mm),
+            ("precurvature_per_mm", t.precurvature_per_mm),
+            ("youngs_modulus_gpa", t.youngs_modulus_gpa),
+            ("poisson_ratio", t.poisson_ratio),
+            ("strain_limit", t.strain_limit),
+            ("extension_min_mm", t.extension_min_mm),
+            ("extension_max_mm", t.extension_max_mm),
+        ];
+        for (k, v) in fields {
+            require(
+                v.is_finite(),
+                || key(k),
+                || format!("must be a finite number, got {v}"),
+            )?;
+        }
+        let positive = [
+            ("outer_diameter_mm", t.outer_diameter_mm),
+            ("straight_length_mm", t.straight_length_mm),
+            ("youngs_modulus_gpa", t.youngs_modulus_gpa),
+            ("strain_limit", t.strain_limit),
+        ];
+        for (k, v) in positive {
+            require(v > 0.0, || key(k), || format!("must be > 0, got {v}"))?;
+        }
+        let non_negative = [
+            ("inner_diameter_mm", t.inner_diameter_mm),
+            ("curved_length_mm", t.curved_length_mm),
+            ("precurvature_per_mm", t.precurvature_per_mm),
+        ];
+        for (k, v) in non_negative {
+            require(v >= 0.0, || key(k), || format!("must be >= 0, got {v}"))?;
+        }
+        require(
+            t.inner_diameter_mm < t.outer_diameter_mm,
+            || key("inner_diameter_mm"),
+            || {
+                format!(
+                    "must be smaller than outer_diameter_mm ({} >= {})",
+                    t.inner_diameter_mm, t.outer_diameter_mm
+                )
+            },
+        )?;
+        require(
+            t.poisson_ratio > -1.0 && t.poisson_ratio < 0.5,
+            || key("poisson_ratio"),
+            || format!("must lie in (-1, 0.5), got {}", t.poisson_ratio),
+        )?;
+        require(
+            t.strain_limit < 0.2,
+            || key("strain_limit"),
+            || {
+                format!(
+                    "is a fraction (0.08 = 8 %), must be < 0.2, got {}",
+                    t.strain_limit
+                )
+            },
+        )?;
+        require(
+            t.extension_max_mm <= 0.0,
+            || key("extension_max_mm"),
+            || {
+                format!(
+                    "the tube base stays behind the front plate (beta <= 0), got {}",
+                    t.extension_max_mm
+                )
+            },
+        )?;
+        require(
+            t.extension_min_mm <= t.extension_max_mm,
+            || key("extension_min_mm"),
+            || {
+                format!(
+                    "must be <= extension_max_mm ({} > {})",
+                    t.extension_min_mm, t.extension_max_mm
+                )
+            },
+        )?;
+        if i + 1 < tubes.len() {
+            let outer = &tubes[i + 1];
+            require(
+                t.outer_diameter_mm <= outer.inner_diameter_mm,
+                || key("outer_diameter_mm"),
+                || {
+                    format!(
+                        "tube does not fit inside the next tube: {} mm > tubes[{}].inner_diameter_mm = {} mm",
+                        t.outer_diameter_mm,
+                        i + 1,
+                        outer.inner_diameter_mm
+                    )
+                },
+            )?;
+            let (li, lo) = (t.total_length_mm(), outer.total_length_mm());
+            require(
+                li >= lo,
+                || key("curved_length_mm"),
+                || {
+                    format!(
+                        "an inner tube must be at least as long as the tube around it \
+                         (straight + curved = {li} mm < {lo} mm of tubes[{}])",
+                        i + 1
+                    )
+                },
+            )?;
+        }
+        let bound = straightening_curvature_bound(t.outer_diameter_mm, t.strain_limit);
+        if t.precurvature_per_mm > bound {
+            warnings.push(Warning {
+                key: key("precurvature_per_mm"),
+                message: format!(
+                    "{} /mm exceeds eq. 3's bound 2 eps / (d (1 + eps)) = {bound:.5} /mm for \
+                     strain_limit {} and outer diameter {} mm: straightening may deform it",
+                    t.precurvature_per_mm, t.strain_limit, t.outer_diameter_mm
+                ),
+            });
+        }
+    }
+    // The telescoping constraints chain consecutive tubes; check that travel leaves a feasible set.
+    if feasible_extension_intervals(tubes).is_none() {
+        return Err(invalid(
+            "tubes".into(),
+            "the extension travel limits and the telescoping constraints leave no feasible \
+             configuration (beta_i <= beta_i+1, inner tips beyond outer tips)",
+        ));
+    }
+    Ok(warnings)
+}
+
+/// The rules of the `[model]` section.
+pub fn validate_model(model: &ModelConfig) -> Result<Vec<Warning>, ConfigError> {
+    require(
+        model.equilibrium_tolerance_rad > 0.0 && model.equilibrium_tolerance_rad < 1e-3,
+        || "model.equilibrium_tolerance_rad".into(),
+        || {
+            format!(
+                "must lie in (0, 1e-3), got {}",
+                model.equilibrium_tolerance_rad
+            )
+        },
+    )?;
+    require(
+        (1..=1000).contains(&model.equilibrium_max_iterations),
+        || "model.equilibrium_max_iterations".into(),
+        || {
+            format!(
+                "must lie in 1..=1000, got {}",
+                model.equilibrium_max_iterations
+            )
+        },
+    )?;
+    Ok(Vec::new())
+}
+
+impl TubeConfig {
+    /// Straight plus curved length.
+    pub fn total_length_mm(&self) -> f64 {
+        self.straight_length_mm + self.curved_length_mm
+    }
+
+    /// The name for messages: the configured one or `tube N`.
+    pub fn label(&self, index: usize) -> String {
+        self.name.clone().unwrap_or_else(|| format!("tube {index}"))
+    }
+}
+
+/// For each tube, the interval of `beta` that still admits feasible values for all inner tubes
+/// (propagated from the innermost outward); `None` when some interval is empty.
+pub(crate) fn feasible_extension_intervals(tubes: &[TubeConfig]) -> Option<Vec<(f64, f64)>> {
+    let mut out: Vec<(f64, f64)> = Vec::with_capacity(tubes.len());
+    for (i, t) in tubes.iter().enumerate() {
+        let (mut lo, mut hi) = (t.extension_min_mm, t.extension_max_mm.min(0.0));
+        if i > 0 {
+            // beta_{i-1} in [beta_i - d, beta_i]  <=>  beta_i in [beta_{i-1}, beta_{i-1} + d].
+            let d = tubes[i - 1].total_length_mm() - t.total_length_mm();
+            let (plo, phi) = out[i - 1];
+            lo = lo.max(plo);
+            hi = hi.min(phi + d);
+        }
+        if lo > hi {
+            return None;
+        }
+        out.push((lo, hi));
+    }
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TWO: &str = r#"
+[[tubes]]
+outer_diameter_mm = 1.778
+inner_diameter_mm = 0.0
+straight_length_mm = 49.0
+curved_length_mm = 27.5
+precurvature_per_mm = 0.0157
+youngs_modulus_gpa = 60.0
+poisson_ratio = 0.33
+strain_limit = 0.08
+extension_min_mm = -76.5
+extension_max_mm = 0.0
+
+[[tubes]]
+outer_diameter_mm = 2.39
+inner_diameter_mm = 2.01
+straight_length_mm = 16.0
+curved_length_mm = 27.5
+precurvature_per_mm = 0.0263
+youngs_modulus_gpa = 60.0
+poisson_ratio = 0.33
+strain_limit = 0.08
+extension_min_mm = -43.5
+extension_max_mm = 0.0
+"#;
+
+    #[test]
+    fn loads_a_valid_description() {
+        let (c, w) = Config::from_toml_str(TWO).unwrap();
+        assert_eq!(c.tubes.len(), 2);
+        assert!(w.is_empty(), "{w:?}");
+        assert_eq!(c.model, ModelConfig::default());
+    }
+
+    #[test]
+    fn unit_less_key_gets_a_hint() {
+        let text = TWO.replacen("outer_diameter_mm = 2.39", "outer_diameter = 2.39", 1);
+        let e = Config::from_toml_str(&text).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("tubes[1].outer_diameter"), "{msg}");
+        assert!(
+            msg.contains("lengths need a unit: outer_diameter_mm"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn feasibility_needs_consistent_travel() {
+        // Inner tube can only be retracted far behind while the outer tube stays forward.
+        let text = TWO.replacen("extension_max_mm = 0.0", "extension_max_mm = -70.0", 1);
+        let text = text.replacen("extension_min_mm = -43.5", "extension_min_mm = -5.0", 1);
+        let e = Config::from_toml_str(&text).unwrap_err();
+        assert!(e.to_string().contains("no feasible configuration"), "{e}");
+    }
+}

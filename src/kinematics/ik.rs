@@ -1,0 +1,397 @@
+//! Inverse kinematics: damped least squares (Levenberg-Marquardt) on the model, with every
+//! iterate projected onto the feasible joint set, so no result breaks the telescoping
+//! constraints or the travel limits. Allocation-free.
+
+use nalgebra::Vector3;
+
+use super::forward::frame_from_direction_roll;
+use super::linalg::cholesky_solve;
+use super::{ForwardSolution, Joints, KinError, Model, MAX_TUBES};
+
+const MAX_JOINTS: usize = 2 * MAX_TUBES;
+
+/// What the tip should reach: a position, optionally a tangent direction, optionally also the
+/// roll about it (full pose; roll in the convention of [`super::forward::roll_of`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkTarget {
+    pub position_mm: Vector3<f64>,
+    /// Unit tangent; normalised by [`IkTarget::new`].
+    pub direction: Option<Vector3<f64>>,
+    pub roll_rad: Option<f64>,
+}
+
+/// Why a target is unusable.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum TargetError {
+    #[error("{field} is not finite")]
+    NonFinite { field: &'static str },
+    #[error("direction has zero length")]
+    ZeroDirection,
+    #[error("roll_rad needs a direction")]
+    RollWithoutDirection,
+}
+
+impl IkTarget {
+    /// A checked target; the direction is normalised.
+    pub fn new(
+        position_mm: [f64; 3],
+        direction: Option<[f64; 3]>,
+        roll_rad: Option<f64>,
+    ) -> Result<IkTarget, TargetError> {
+        if position_mm.iter().any(|v| !v.is_finite()) {
+            return Err(TargetError::NonFinite {
+                field: "position_mm",
+            });
+        }
+        let direction = match direction {
+            None => None,
+            Some(d) => {
+                if d.iter().any(|v| !v.is_finite()) {
+                    return Err(TargetError::NonFinite { field: "direction" });
+                }
+                let v = Vector3::from(d);
+                let norm = v.norm();
+                if norm < 1e-12 {
+                    return Err(TargetError::ZeroDirection);
+                }
+                Some(v / norm)
+            }
+        };
+        if let Some(r) = roll_rad {
+            if !r.is_finite() {
+                return Err(TargetError::NonFinite { field: "roll_rad" });
+            }
+            if direction.is_none() {
+                return Err(TargetError::RollWithoutDirection);
+            }
+        }
+        Ok(IkTarget {
+            position_mm: Vector3::from(position_mm),
+            direction,
+            roll_rad,
+        })
+    }
+
+    /// The position and tangent of a forward solution (roll too when `with_roll`).
+    pub fn from_solution(sol: &ForwardSolution, with_direction: bool, with_roll: bool) -> IkTarget {
+        IkTarget {
+            position_mm: sol.position(),
+            direction: with_direction.then(|| sol.direction()),
+            roll_rad: (with_direction && with_roll)
+                .then(|| super::forward::roll_of(&sol.tip.rotation)),
+        }
+    }
+}
+
+/// Solver settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkOptions {
+    pub max_iterations: u32,
+    /// Reachable when the position error is at most this...
+    pub position_tolerance_mm: f64,
+    /// ...and the direction (and roll) errors at most this.
+    pub angle_tolerance_rad: f64,
+    /// Weight of angular residuals against position residuals (mm per rad).
+    pub orientation_weight_mm_per_rad: f64,
+    /// Initial Levenberg-Marquardt damping, relative to the diagonal of J^T J.
+    pub initial_damping: f64,
+    /// Extra starts (spread rotations, mid-travel extensions) tried when a run ends unreachable.
+    pub restarts: u32,
+}
+
+impl Default for IkOptions {
+    fn default() -> Self {
+        IkOptions {
+            max_iterations: 60,
+            position_tolerance_mm: 1e-8,
+            angle_tolerance_rad: 1e-9,
+            orientation_weight_mm_per_rad: 20.0,
+            initial_damping: 1e-3,
+            restarts: 0,
+        }
+    }
+}
+
+/// The outcome of an inverse kinematics solve. `joints` are always feasible and finite.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkResult {
+    pub joints: Joints,
+    /// Forward solution at `joints` (its angles warm-start the next solve).
+    pub solution: ForwardSolution,
+    /// The solver stopped on its criteria (target reached or no further progress possible).
+    pub converged: bool,
+    /// The target was reached within the tolerances; otherwise `joints` is the closest found.
+    pub reachable: bool,
+    pub position_error_mm: f64,
+    pub direction_error_rad: f64,
+    pub roll_error_rad: f64,
+    pub iterations: u32,
+}
+
+/// Residual with up to six rows and its size.
+struct Residual {
+    r: [f64; 6],
+    m: usize,
+    position_error: f64,
+    direction_error: f64,
+    roll_error: f64,
+}
+
+impl Residual {
+    fn cost(&self) -> f64 {
+        0.5 * self.r[..self.m].iter().map(|v| v * v).sum::<f64>()
+    }
+}
+
+impl Model {
+    fn residual(&self, target: &IkTarget, tip: &nalgebra::Isometry3<f64>, w: f64) -> Residual {
+        let dp = tip.translation.vector - target.position_mm;
+        let mut res = Residual {
+            r: [dp.x, dp.y, dp.z, 0.0, 0.0, 0.0],
+            m: 3,
+            position_error: dp.norm(),
+            direction_error: 0.0,
+            roll_error: 0.0,
+        };
+        if let Some(dir) = target.direction {
+            let z = tip.rotation * Vector3::z();
+            res.direction_error = z.angle(&dir);
+            let e = match target.roll_rad {
+                None => z - dir,
+                Some(roll) => {
+                    let want = frame_from_direction_roll(&dir, roll);
+                    let err = tip.rotation * want.inverse();
+                    let rel = want.inverse() * tip.rotation;
+                    let x = rel * Vector3::x();
+                    res.roll_error = x.y.atan2(x.x).abs();
+                    err.scaled_axis()
+                }
+            };
+            res.r[3..6].copy_from_slice(&[w * e.x, w * e.y, w * e.z]);
+            res.m = 6;
+        }
+        res
+    }
+
+    /// Equilibrium and tip pose without the strain and stability extras (the LM inner loop).
+    fn pose_only(
+        &self,
+        q: &Joints,
+        warm: &[f64],
+    ) -> Result<(super::Equilibrium, nalgebra::Isometry3<f64>), KinError> {
+        let eq = self.equilibrium_in(self.regions(q), &q.alpha_rad, Some(warm))?;
+        let tip = self.tip_pose(&eq.regions, eq.theta_rad[0]);
+        Ok((eq, tip))
+    }
+
+    /// Solves for joints reaching `target`, starting from `initial` (projected onto the feasible
+    /// set first) and warm-starting the equilibrium from `warm_theta` when given.
+    pub fn inverse(
+        &self,
+        target: &IkTarget,
+        initial: &Joints,
+        warm_theta: Option<&[f64]>,
+        options: &IkOptions,
+    ) -> Result<IkResult, KinError> {
+        self.check_shape(initial)?;
+        let mut best = self.inverse_once(target, initial, warm_theta, options)?;
+        let mut attempt = 0;
+        while !best.reachable && attempt < options.restarts {
+            attempt += 1;
+            let start = self.restart_seed(initial, attempt, options.restarts);
+            if let Ok(r) = self.inverse_once(target, &start, None, options) {
+                let better = r.reachable
+                    || r.position_error_mm + r.direction_error_rad
+                        < best.position_error_mm + best.direction_error_rad;
+                let iterations = best.iterations + r.iterations;
+                if better {
+                    best = r;
+                }
+                best.iterations = iterations;
+            }
+        }
+        Ok(best)
+    }
+
+    /// A deterministic spread of starting points: rotations fanned out, extensions mid-travel.
+    fn restart_seed(&self, initial: &Joints, attempt: u32, total: u32) -> Joints {
+        let mut q = *initial;
+        let frac = attempt as f64 / (total + 1) as f64;
+        for i in 0..self.n {
+            let t = &self.tubes[i];
+            let golden = 0.618_033_988_749_895 * (i as f64 + 1.0);
+            q.alpha_rad[i] = initial.alpha_rad[i]
+                + std::f64::consts::TAU * ((frac + golden * attempt as f64) % 1.0);
+            let mid = 0.5 * (t.feasible_min_mm + t.feasible_max_mm);
+            q.beta_mm[i] = mid + (frac - 0.5) * 0.5 * (t.feasible_max_mm - t.feasible_min_mm);
+        }
+        self.clamp_to_feasible(&mut q);
+        q
+    }
+
+    fn inverse_once(
+        &self,
+        target: &IkTarget,
+        initial: &Joints,
+        warm_theta: Option<&[f64]>,
+        options: &IkOptions,
+    ) -> Result<IkResult, KinError> {
+        let n = self.n;
+        let nj = 2 * n;
+        let w = options.orientation_weight_mm_per_rad;
+        let mut q = *initial;
+        self.clamp_to_feasible(&mut q);
+        let start_theta: &[f64] = match warm_theta {
+            Some(t) => t,
+            None => &q.alpha_rad[..n],
+        };
+        let (mut eq, mut tip) = self.pose_only(&q, start_theta)?;
+        let mut res = self.residual(target, &tip, w);
+        let mut cost = res.cost();
+        let mut lambda = options.initial_damping;
+        let mut iterations = 0;
+        let mut converged = false;
+        let reached = |r: &Residual| {
+            r.position_error <= options.position_tolerance_mm
+                && r.direction_error <= options.angle_tolerance_rad
+                && r.roll_error <= options.angle_tolerance_rad
+        };
+        while iterations < options.max_iterations {
+            if reached(&res) {
+                converged = true;
+                break;
+            }
+            iterations += 1;
+            let sol = self.solution_light(eq, tip);
+            let jac = match self.jacobian(&q, &sol) {
+                Ok(j) => j,
+                Err(_) => break,
+            };
+            // Residual Jacobian rows (m x 2n).
+            let mut jr = [[0.0; MAX_JOINTS]; 6];
+            let z = tip.rotation * Vector3::z();
+            for c in 0..nj {
+                let v = jac.linear.column(c);
+                let om = Vector3::new(
+                    jac.angular[(0, c)],
+                    jac.angular[(1, c)],
+                    jac.angular[(2, c)],
+                );
+                jr[0][c] = v[0];
+                jr[1][c] = v[1];
+                jr[2][c] = v[2];
+                if res.m == 6 {
+                    let d = if target.roll_rad.is_some() {
+                        om
+                    } else {
+                        om.cross(&z)
+                    };
+                    jr[3][c] = w * d.x;
+                    jr[4][c] = w * d.y;
+                    jr[5][c] = w * d.z;
+                }
+            }
+            let mut a = [[0.0; MAX_JOINTS]; MAX_JOINTS];
+            let mut g = [0.0; MAX_JOINTS];
+            for i in 0..nj {
+                for k in i..nj {
+                    let s: f64 = (0..res.m).map(|r| jr[r][i] * jr[r][k]).sum();
+                    a[i][k] = s;
+                    a[k][i] = s;
+                }
+                g[i] = (0..res.m).map(|r| jr[r][i] * res.r[r]).sum();
+            }
+            let gmax = g[..nj].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if gmax < 1e-15 {
+                converged = true; // stationary: a local minimum of the residual
+                break;
+            }
+            let mut accepted = false;
+            let mut stalled = false;
+            for _ in 0..12 {
+                let mut damped = a;
+                for (i, row) in damped.iter_mut().enumerate().take(nj) {
+                    row[i] += lambda * (a[i][i] + 1e-6);
+                }
+                let mut rhs = [0.0; MAX_JOINTS];
+                for i in 0..nj {
+                    rhs[i] = -g[i];
+                }
+                let Some(dq) = cholesky_solve(&damped, nj, &rhs) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                if dq[..nj].iter().any(|v| !v.is_finite()) {
+                    lambda *= 10.0;
+                    continue;
+                }
+                let mut trial = q;
+                for i in 0..n {
+                    trial.beta_mm[i] += dq[i];
+                    trial.alpha_rad[i] += dq[n + i];
+                }
+                self.clamp_to_feasible(&mut trial);
+                let moved = (0..n)
+                    .map(|i| {
+                        (trial.beta_mm[i] - q.beta_mm[i])
+                            .abs()
+                            .max((trial.alpha_rad[i] - q.alpha_rad[i]).abs())
+                    })
+                    .fold(0.0, f64::max);
+                if moved < 1e-14 {
+                    stalled = true;
+                    break;
+                }
+                if let Ok((teq, ttip)) = self.pose_only(&trial, &eq.theta_rad[..n]) {
+                    let tres = self.residual(target, &ttip, w);
+                    let tcost = tres.cost();
+                    if tcost < cost {
+                        q = trial;
+                        eq = teq;
+                        tip = ttip;
+                        res = tres;
+                        cost = tcost;
+                        lambda = (lambda * 0.1).max(1e-12);
+                        accepted = true;
+                        break;
+                    }
+                }
+                lambda *= 10.0;
+            }
+            if !accepted {
+                // No descent even with heavy damping: a local minimum (or a bound) stops us.
+                converged = stalled || lambda > 1e6;
+                break;
+            }
+        }
+        let reachable = reached(&res);
+        let solution = self.solution_from(eq);
+        Ok(IkResult {
+            joints: q,
+            solution,
+            converged: converged || reachable,
+            reachable,
+            position_error_mm: res.position_error,
+            direction_error_rad: res.direction_error,
+            roll_error_rad: res.roll_error,
+            iterations,
+        })
+    }
+
+    /// A forward solution without the eigenvalue and strain work (for the Jacobian inside LM).
+    fn solution_light(
+        &self,
+        eq: super::Equilibrium,
+        tip: nalgebra::Isometry3<f64>,
+    ) -> ForwardSolution {
+        ForwardSolution {
+            tip,
+            equilibrium: eq,
+            stability_margin: f64::NAN,
+            stable: false,
+            max_strain: [0.0; MAX_TUBES],
+            strain_ok: false,
+        }
+    }
+}
