@@ -1,3 +1,4 @@
 //! The control loop: the fixed-rate thread and its timing ([`rt`]).
 
 pub mod rt;
+pub mod tip_path;
