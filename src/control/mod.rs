@@ -2,4 +2,5 @@
 
 pub mod joint_move;
 pub mod rt;
+pub mod safety;
 pub mod tip_path;
