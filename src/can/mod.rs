@@ -1,57 +1,107 @@
-//! The frame-level CAN bus: one classic-frame type and one trait, with three backends
-//! (SocketCAN for can0/vcan0, an in-process bus, and a python-can compatible UDP multicast bus).
+//! The frame-level CAN bus: one classic-frame type and one object-safe trait, [`Bus`], with
+//! three backends chosen by a [`BusSpec`] string:
+//! - [`socketcan_bus`]: Linux SocketCAN (`can0` on the bench, `vcan0` in the HIL VM);
+//! - [`inproc`]: an in-process bus for tests and the built-in simulator (`inproc`, `inproc:NAME`);
+//! - [`udp`]: a UDP multicast bus wire-compatible with python-can's `udp_multicast` interface
+//!   (`udp://239.74.163.2:43113`), for separate processes on machines without kernel CAN.
+//!
+//! Sending and receiving never allocate: frames are `Copy`, buffers are preallocated.
 
-/// A classic CAN 2.0A data frame: 11-bit identifier, up to 8 data bytes.
+mod error;
+mod error_frame;
+mod frame;
+pub mod inproc;
+pub mod msgpack;
+mod poll;
+pub mod socketcan_bus;
+mod spec;
+pub mod udp;
+
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+pub use error::{CanError, ErrorKind};
+pub use error_frame::{class as error_class, controller as error_controller};
+pub use error_frame::{ControllerState, ErrorFrame};
+pub use frame::{Frame, FrameParseError};
+pub use spec::{BusSpec, DEFAULT_UDP_GROUP};
+
+/// Wall-clock time in nanoseconds since the Unix epoch (what MCAP's `log_time` expects).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
+pub struct Timestamp(u64);
+
+impl Timestamp {
+    pub fn now() -> Timestamp {
+        Timestamp::from_system_time(SystemTime::now())
+    }
+
+    pub fn from_nanos(nanos: u64) -> Timestamp {
+        Timestamp(nanos)
+    }
+
+    pub fn from_system_time(t: SystemTime) -> Timestamp {
+        let nanos = t
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos().min(u64::MAX as u128) as u64)
+            .unwrap_or(0);
+        Timestamp(nanos)
+    }
+
+    /// Seconds since the epoch as python-can's `Message.timestamp` carries them.
+    pub fn from_secs_f64(secs: f64) -> Timestamp {
+        if secs.is_finite() && secs > 0.0 {
+            Timestamp((secs * 1e9) as u64)
+        } else {
+            Timestamp(0)
+        }
+    }
+
+    pub fn as_nanos(&self) -> u64 {
+        self.0
+    }
+
+    pub fn as_secs_f64(&self) -> f64 {
+        Duration::from_nanos(self.0).as_secs_f64()
+    }
+}
+
+/// A frame as it came off the bus, with the time it was received.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Received {
+    pub frame: Frame,
+    pub timestamp: Timestamp,
+}
+
+/// One endpoint on a CAN bus.
 ///
-/// Fixed-size and `Copy` so the control loop can move frames without allocating.
-#[derive(Clone, Copy, PartialEq, Eq, Hash)]
-pub struct Frame {
-    id: u16,
-    len: u8,
-    data: [u8; 8],
+/// Every backend: frames this endpoint sends are not received back by it; received frames come
+/// in bus order; a controller error report comes back as `Err(CanError::BusFault { .. })` in its
+/// place in the stream, and the bus stays usable (see [`CanError::is_recoverable`]).
+pub trait Bus: Send {
+    /// Queue one frame for transmission without blocking. A full transmit queue is
+    /// [`CanError::TxBusy`].
+    fn send(&mut self, frame: &Frame) -> Result<(), CanError>;
+
+    /// The next received frame if one is waiting; `Ok(None)` otherwise. Never blocks.
+    fn try_recv(&mut self) -> Result<Option<Received>, CanError>;
+
+    /// The next received frame, waiting at most `timeout`; `Ok(None)` when it expires.
+    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<Received>, CanError>;
+
+    /// The bus as configured (`vcan0`, `inproc:sim`, `udp://239.74.163.2:43113`), for logs.
+    fn name(&self) -> &str;
 }
 
-impl Frame {
-    /// Largest 11-bit identifier.
-    pub const MAX_ID: u16 = 0x7FF;
-
-    /// A data frame; `None` when the id is over 11 bits or the payload over 8 bytes.
-    pub fn new(id: u16, payload: &[u8]) -> Option<Frame> {
-        if id > Self::MAX_ID || payload.len() > 8 {
-            return None;
-        }
-        let mut data = [0u8; 8];
-        data[..payload.len()].copy_from_slice(payload);
-        Some(Frame {
-            id,
-            len: payload.len() as u8,
-            data,
-        })
+impl<B: Bus + ?Sized> Bus for Box<B> {
+    fn send(&mut self, frame: &Frame) -> Result<(), CanError> {
+        (**self).send(frame)
     }
-
-    pub fn id(&self) -> u16 {
-        self.id
+    fn try_recv(&mut self) -> Result<Option<Received>, CanError> {
+        (**self).try_recv()
     }
-
-    pub fn data(&self) -> &[u8] {
-        &self.data[..self.len as usize]
+    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<Received>, CanError> {
+        (**self).recv_timeout(timeout)
     }
-
-    pub fn len(&self) -> usize {
-        self.len as usize
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-}
-
-impl std::fmt::Debug for Frame {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{:03X}#", self.id)?;
-        for b in self.data() {
-            write!(f, "{b:02X}")?;
-        }
-        Ok(())
+    fn name(&self) -> &str {
+        (**self).name()
     }
 }
