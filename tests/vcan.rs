@@ -3,6 +3,7 @@
 //! a guest where vcan0 exists and is up. Needs nothing else: no `ip`, no can-utils.
 #![cfg(feature = "vcan-tests")]
 
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use cannula::can::socketcan_bus::SocketCanBus;
@@ -10,6 +11,12 @@ use cannula::can::{error_class, Bus, BusSpec, CanError, ErrorKind, Frame};
 use socketcan::{CanFrame, EmbeddedFrame, ExtendedId, Socket, StandardId};
 
 const WAIT: Duration = Duration::from_secs(5);
+
+/// The tests share vcan0 (every socket sees every frame), so they take turns.
+fn serial() -> MutexGuard<'static, ()> {
+    static SERIAL: Mutex<()> = Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 fn open() -> Box<dyn Bus> {
     "vcan0"
@@ -44,6 +51,7 @@ fn settle(bus: &mut dyn Bus) {
 
 #[test]
 fn thousand_round_trips_between_two_sockets() {
+    let _turn = serial();
     let mut master = open();
     let mut drive = open();
     assert_eq!(master.name(), "vcan0");
@@ -61,6 +69,7 @@ fn thousand_round_trips_between_two_sockets() {
 
 #[test]
 fn sender_does_not_hear_itself_and_every_other_socket_does() {
+    let _turn = serial();
     let mut a = open();
     let mut b = open();
     let mut c = open();
@@ -93,6 +102,7 @@ fn sender_does_not_hear_itself_and_every_other_socket_does() {
 }
 #[test]
 fn extended_frames_are_filtered_out() {
+    let _turn = serial();
     let mut rx = open();
     settle(rx.as_mut());
     let raw = socketcan::CanSocket::open("vcan0").unwrap();
@@ -120,6 +130,7 @@ fn extended_frames_are_filtered_out() {
 
 #[test]
 fn error_frames_come_back_as_bus_faults() {
+    let _turn = serial();
     let mut rx = open();
     settle(rx.as_mut());
     // vcan has no controller, but a raw socket may write an error frame; receivers with an
@@ -148,6 +159,7 @@ fn error_frames_come_back_as_bus_faults() {
 
 #[test]
 fn timeouts_and_missing_interfaces() {
+    let _turn = serial();
     let mut bus = SocketCanBus::open("vcan0").unwrap();
     let start = Instant::now();
     // Other tests may be sending; only check that the call returns, and never early with None.
@@ -164,4 +176,64 @@ fn timeouts_and_missing_interfaces() {
         "{missing}"
     );
     assert!(missing.to_string().contains("vcan9 does not exist"));
+}
+
+#[test]
+fn frames_dropped_by_the_kernel_are_reported() {
+    let _turn = serial();
+    let mut tx = open();
+    let mut rx = open();
+    settle(rx.as_mut());
+    // Far more than a socket's receive buffer holds while nobody reads.
+    const SENT: u32 = 20_000;
+    for seq in 0..SENT {
+        let f = Frame::new(0x3B0, &seq.to_le_bytes()).unwrap();
+        loop {
+            match tx.send(&f) {
+                Ok(()) => break,
+                Err(e) if e.kind() == ErrorKind::TxBusy => {
+                    std::thread::sleep(Duration::from_millis(1))
+                }
+                Err(e) => panic!("{e}"),
+            }
+        }
+    }
+    let (mut received, mut lost, mut last) = (0u64, 0u64, None);
+    let mut marker_sent = false;
+    loop {
+        match rx.recv_timeout(Duration::from_millis(200)) {
+            Ok(Some(r)) => {
+                let seq = u32::from_le_bytes(r.frame.data().try_into().unwrap());
+                assert!(
+                    last.is_none_or(|l| seq > l),
+                    "frames out of order: {seq} after {last:?}"
+                );
+                last = Some(seq);
+                received += 1;
+            }
+            // The kernel tells of drops with the next frame queued after them: send one more.
+            Ok(None) if !marker_sent => {
+                tx.send(&Frame::new(0x3B0, &SENT.to_le_bytes()).unwrap())
+                    .unwrap();
+                marker_sent = true;
+            }
+            Ok(None) => break,
+            Err(CanError::FramesLost { lost: n, .. }) => lost += n,
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert!(
+        lost > 0,
+        "no drop reported although {received} of {SENT} frames arrived"
+    );
+    assert_eq!(
+        last,
+        Some(SENT),
+        "the frame sent after the drops arrived last"
+    );
+    assert_eq!(
+        received + lost,
+        SENT as u64 + 1,
+        "every frame is either received or counted lost"
+    );
 }

@@ -3,7 +3,10 @@
 //! The socket is non-blocking; `recv_timeout` waits with `poll(2)`. All controller error classes
 //! are enabled and come back as [`CanError::BusFault`] (bus-off, error-passive, no ack, ...).
 //! A kernel acceptance filter passes only 11-bit frames (CANopen), so 29-bit traffic sharing the
-//! bus never reaches the control loop. Receive timestamps are the kernel's (`SO_TIMESTAMPNS`).
+//! bus never reaches the control loop. Receive timestamps are the kernel's (`SO_TIMESTAMPNS`),
+//! and frames the kernel dropped because the socket queue overflowed are reported
+//! (`SO_RXQ_OVFL`) as [`CanError::FramesLost`]. The kernel reports drops with the next frame
+//! it queues after them, so the error comes just before that frame.
 
 use std::io;
 use std::os::fd::AsRawFd;
@@ -12,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use socketcan::frame::can_frame_default;
 use socketcan::{CanFilter, CanFrame, CanSocket, Socket, SocketOptions};
+use std::mem::{size_of, size_of_val};
 
 use super::{Bus, CanError, ErrorFrame, Frame, Received, Timestamp};
 
@@ -19,12 +23,17 @@ const CAN_EFF_FLAG: u32 = 0x8000_0000;
 const CAN_RTR_FLAG: u32 = 0x4000_0000;
 const CAN_ERR_FLAG: u32 = 0x2000_0000;
 const CAN_SFF_MASK: u32 = 0x7FF;
+/// `SO_RXQ_OVFL` (the same on every Linux architecture).
+const SO_RXQ_OVFL: libc::c_int = 40;
 
 /// An open raw CAN socket on one interface.
 pub struct SocketCanBus {
     socket: CanSocket,
     label: Arc<str>,
-    kernel_timestamps: bool,
+    /// The kernel's running count of frames dropped on this socket (`SO_RXQ_OVFL`).
+    dropped: u32,
+    /// A frame read together with news of a drop: returned after the [`CanError::FramesLost`].
+    pending: Option<(libc::can_frame, Timestamp)>,
 }
 
 impl SocketCanBus {
@@ -62,13 +71,90 @@ impl SocketCanBus {
             "set the 11-bit acceptance filter",
             socket.set_filters(&[CanFilter::new(0, CAN_EFF_FLAG)]),
         )?;
-        // Kernel receive timestamps are better for recording; fall back to reading the clock.
-        let kernel_timestamps = socket.set_recv_timestamp(true).is_ok();
+        // Kernel receive timestamps are better for recording than reading the clock later.
+        setup("enable receive timestamps", socket.set_recv_timestamp(true))?;
+        // Report frames the kernel dropped because we read too slowly, instead of losing them
+        // silently.
+        setup(
+            "enable drop counting",
+            socket.set_socket_option_int(libc::SOL_SOCKET, SO_RXQ_OVFL, 1),
+        )?;
         Ok(SocketCanBus {
             socket,
             label: interface.into(),
-            kernel_timestamps,
+            dropped: 0,
+            pending: None,
         })
+    }
+
+    /// One raw frame with its kernel timestamp and the socket's drop counter, without
+    /// allocating; `Ok(None)` when nothing is waiting.
+    fn read_raw(&self) -> io::Result<Option<(libc::can_frame, Timestamp, Option<u32>)>> {
+        let mut frame = can_frame_default();
+        let mut iov = libc::iovec {
+            iov_base: (&mut frame as *mut libc::can_frame).cast(),
+            iov_len: size_of::<libc::can_frame>(),
+        };
+        // u64 elements keep the control buffer aligned for cmsghdr.
+        let mut control = [0u64; 16];
+        // SAFETY: an all-zero msghdr is valid; the pointers set below outlive the call.
+        let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
+        msg.msg_iov = &mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = control.as_mut_ptr().cast();
+        msg.msg_controllen = size_of_val(&control) as _;
+        loop {
+            // SAFETY: `msg` describes valid buffers for the frame and the control messages.
+            let n = unsafe { libc::recvmsg(self.socket.as_raw_fd(), &mut msg, libc::MSG_DONTWAIT) };
+            if n < 0 {
+                let e = io::Error::last_os_error();
+                match e.kind() {
+                    io::ErrorKind::WouldBlock => return Ok(None),
+                    io::ErrorKind::Interrupted => continue,
+                    _ => return Err(e),
+                }
+            }
+            if n as usize != size_of::<libc::can_frame>() {
+                return Err(io::Error::new(
+                    io::ErrorKind::InvalidData,
+                    "short or oversized CAN frame from the kernel",
+                ));
+            }
+            break;
+        }
+        let mut timestamp = None;
+        let mut dropped = None;
+        // SAFETY: the kernel filled `control` with well-formed cmsgs up to msg_controllen; each
+        // payload is read unaligned with the size its type defines.
+        unsafe {
+            let mut cmsg = libc::CMSG_FIRSTHDR(&msg);
+            while !cmsg.is_null() {
+                let data = libc::CMSG_DATA(cmsg);
+                let len = (*cmsg).cmsg_len as usize;
+                match ((*cmsg).cmsg_level, (*cmsg).cmsg_type) {
+                    (libc::SOL_SOCKET, libc::SO_TIMESTAMPNS)
+                        if len >= libc::CMSG_LEN(size_of::<libc::timespec>() as u32) as usize =>
+                    {
+                        let ts: libc::timespec = std::ptr::read_unaligned(data.cast());
+                        timestamp = Some(Timestamp::from_nanos(
+                            (ts.tv_sec as u64).saturating_mul(1_000_000_000) + ts.tv_nsec as u64,
+                        ));
+                    }
+                    (libc::SOL_SOCKET, SO_RXQ_OVFL)
+                        if len >= libc::CMSG_LEN(size_of::<u32>() as u32) as usize =>
+                    {
+                        dropped = Some(std::ptr::read_unaligned(data.cast::<u32>()));
+                    }
+                    _ => {}
+                }
+                cmsg = libc::CMSG_NXTHDR(&msg, cmsg);
+            }
+        }
+        Ok(Some((
+            frame,
+            timestamp.unwrap_or_else(Timestamp::now),
+            dropped,
+        )))
     }
 
     fn io_error(&self, op: &'static str, source: io::Error) -> CanError {
@@ -150,21 +236,25 @@ impl Bus for SocketCanBus {
 
     fn try_recv(&mut self) -> Result<Option<Received>, CanError> {
         loop {
-            let read = if self.kernel_timestamps {
-                self.socket
-                    .read_frame_with_timestamps()
-                    .map(|(f, ts)| (f, ts.socket.map(Timestamp::from_system_time)))
-            } else {
-                self.socket.read_frame().map(|f| (f, None))
+            let (raw, timestamp) = match self.pending.take() {
+                Some(p) => p,
+                None => match self.read_raw() {
+                    Ok(None) => return Ok(None),
+                    Ok(Some((raw, timestamp, dropped))) => {
+                        let lost = dropped.map_or(0, |d| d.wrapping_sub(self.dropped));
+                        if lost > 0 {
+                            self.dropped = dropped.unwrap_or(self.dropped);
+                            self.pending = Some((raw, timestamp));
+                            return Err(CanError::FramesLost {
+                                bus: self.label.clone(),
+                                lost: lost as u64,
+                            });
+                        }
+                        (raw, timestamp)
+                    }
+                    Err(e) => return Err(self.io_error("receive", e)),
+                },
             };
-            let (raw, timestamp) = match read {
-                Ok(r) => r,
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => return Ok(None),
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                Err(e) => return Err(self.io_error("receive", e)),
-            };
-            let timestamp = timestamp.unwrap_or_else(Timestamp::now);
-            let raw: &libc::can_frame = raw.as_ref();
             match decode(raw.can_id, raw.can_dlc, raw.data) {
                 Decoded::Data(frame) => return Ok(Some(Received { frame, timestamp })),
                 Decoded::Fault(fault) => {
