@@ -10,6 +10,10 @@ use cannula::can::msgpack::{encode, MAX_ENCODED_LEN};
 use cannula::can::udp::UdpBus;
 use cannula::can::{Bus, BusSpec, CanError, Frame, DEFAULT_UDP_GROUP};
 
+#[path = "can_support/alloc_counter.rs"]
+mod alloc_counter;
+use alloc_counter::allocations_in;
+
 const WAIT: Duration = Duration::from_secs(5);
 
 fn in_namespace() {
@@ -80,12 +84,20 @@ fn thousand_round_trips_between_threads() {
             slave.send(&reply).unwrap();
         }
     });
-    for i in 0..1000 {
-        master.send(&frame(0x601, i)).unwrap();
-        let r = master.recv_timeout(WAIT).unwrap().expect("reply");
-        assert_eq!(r.frame, frame(0x581, i));
-    }
+    let start = std::time::Instant::now();
+    let allocations = allocations_in(|| {
+        for i in 0..1000 {
+            master.send(&frame(0x601, i)).unwrap();
+            let r = master.recv_timeout(WAIT).unwrap().expect("reply");
+            assert_eq!(r.frame, frame(0x581, i));
+        }
+    });
+    println!("1000 UDP round trips in {:?}", start.elapsed());
     echo.join().unwrap();
+    assert_eq!(
+        allocations, 0,
+        "{allocations} allocations on the UDP send/receive path"
+    );
 }
 
 #[test]

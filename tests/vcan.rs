@@ -10,6 +10,10 @@ use cannula::can::socketcan_bus::SocketCanBus;
 use cannula::can::{error_class, Bus, BusSpec, CanError, ErrorKind, Frame};
 use socketcan::{CanFrame, EmbeddedFrame, ExtendedId, Socket, StandardId};
 
+#[path = "can_support/alloc_counter.rs"]
+mod alloc_counter;
+use alloc_counter::allocations_in;
+
 const WAIT: Duration = Duration::from_secs(5);
 
 /// The tests share vcan0 (every socket sees every frame), so they take turns.
@@ -56,14 +60,20 @@ fn thousand_round_trips_between_two_sockets() {
     let mut drive = open();
     assert_eq!(master.name(), "vcan0");
     let start = Instant::now();
-    for seq in 0..1000u32 {
-        let request = Frame::new(0x601, &seq.to_le_bytes()).unwrap();
-        master.send(&request).unwrap();
-        assert_eq!(recv_id(drive.as_mut(), 0x601), request, "request {seq}");
-        let reply = Frame::new(0x581, &seq.to_le_bytes()).unwrap();
-        drive.send(&reply).unwrap();
-        assert_eq!(recv_id(master.as_mut(), 0x581), reply, "reply {seq}");
-    }
+    let allocations = allocations_in(|| {
+        for seq in 0..1000u32 {
+            let request = Frame::new(0x601, &seq.to_le_bytes()).unwrap();
+            master.send(&request).unwrap();
+            assert_eq!(recv_id(drive.as_mut(), 0x601), request, "request {seq}");
+            let reply = Frame::new(0x581, &seq.to_le_bytes()).unwrap();
+            drive.send(&reply).unwrap();
+            assert_eq!(recv_id(master.as_mut(), 0x581), reply, "reply {seq}");
+        }
+    });
+    assert_eq!(
+        allocations, 0,
+        "{allocations} allocations on the SocketCAN send/receive path"
+    );
     println!("1000 round trips on vcan0 in {:?}", start.elapsed());
 }
 
