@@ -66,8 +66,12 @@ impl Queue {
     }
 }
 
+/// Where receive timestamps come from: the wall clock, or a test's mock clock.
+pub type Clock = Arc<dyn Fn() -> Timestamp + Send + Sync>;
+
 struct Shared {
     label: Arc<str>,
+    clock: Option<Clock>,
     /// One slot per endpoint ever joined; `None` once it left (slots are reused).
     queues: Mutex<Vec<Option<Queue>>>,
     wake: Condvar,
@@ -79,8 +83,15 @@ impl Shared {
         self.queues.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    fn deliver(&self, from: usize, item: Item) {
+    /// Put the item made from the delivery time into every other endpoint's queue. The time is
+    /// read under the lock so timestamps never go backwards along the bus order.
+    fn deliver(&self, from: usize, item: impl FnOnce(Timestamp) -> Item) {
         let mut queues = self.lock();
+        let now = match &self.clock {
+            Some(clock) => clock(),
+            None => Timestamp::now(),
+        };
+        let item = item(now);
         for (slot, queue) in queues.iter_mut().enumerate() {
             if slot != from {
                 if let Some(q) = queue {
@@ -107,8 +118,19 @@ fn registry() -> &'static Mutex<HashMap<String, Weak<Shared>>> {
 impl InprocBus {
     /// A new private bus (not in the registry) and its first endpoint; more with [`Self::endpoint`].
     pub fn new(name: &str) -> InprocBus {
+        InprocBus::create(name, None)
+    }
+
+    /// A new private bus whose receive timestamps come from `clock` (a mock clock makes a
+    /// recorded run reproducible byte for byte).
+    pub fn with_clock(name: &str, clock: Clock) -> InprocBus {
+        InprocBus::create(name, Some(clock))
+    }
+
+    fn create(name: &str, clock: Option<Clock>) -> InprocBus {
         let shared = Arc::new(Shared {
             label: format!("inproc:{name}").into(),
+            clock,
             queues: Mutex::new(Vec::new()),
             wake: Condvar::new(),
         });
@@ -163,7 +185,7 @@ impl InprocBus {
     /// (fault injection: bus-off, error-passive).
     pub fn inject_fault(&self, fault: ErrorFrame) {
         self.shared
-            .deliver(self.slot, Item::Fault(fault, Timestamp::now()));
+            .deliver(self.slot, |now| Item::Fault(fault, now));
     }
 
     fn take(&self, queues: &mut [Option<Queue>]) -> Option<Result<Received, CanError>> {
@@ -196,11 +218,10 @@ impl Drop for InprocBus {
 
 impl Bus for InprocBus {
     fn send(&mut self, frame: &Frame) -> Result<(), CanError> {
-        let received = Received {
-            frame: *frame,
-            timestamp: Timestamp::now(),
-        };
-        self.shared.deliver(self.slot, Item::Frame(received));
+        let frame = *frame;
+        self.shared.deliver(self.slot, |timestamp| {
+            Item::Frame(Received { frame, timestamp })
+        });
         Ok(())
     }
 
@@ -267,6 +288,28 @@ mod tests {
         assert_eq!(b.try_recv().unwrap().unwrap().frame, frame(0x100, 0));
         assert_eq!(b.try_recv().unwrap().unwrap().frame, frame(0x100, 1));
         assert_eq!(b.try_recv().unwrap(), None);
+    }
+
+    #[test]
+    fn timestamps_come_from_the_bus_clock() {
+        use std::sync::atomic::{AtomicU64, Ordering};
+        let ticks = Arc::new(AtomicU64::new(1000));
+        let t = ticks.clone();
+        let mut a = InprocBus::with_clock(
+            "t4",
+            Arc::new(move || Timestamp::from_nanos(t.fetch_add(1, Ordering::SeqCst))),
+        );
+        let mut b = a.endpoint();
+        a.send(&frame(0x100, 1)).unwrap();
+        b.send(&frame(0x101, 2)).unwrap();
+        assert_eq!(
+            b.try_recv().unwrap().unwrap().timestamp,
+            Timestamp::from_nanos(1000)
+        );
+        assert_eq!(
+            a.try_recv().unwrap().unwrap().timestamp,
+            Timestamp::from_nanos(1001)
+        );
     }
 
     #[test]
