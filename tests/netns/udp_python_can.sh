@@ -3,6 +3,7 @@
 # namespace (multicast must never leave by the default route, see shared/design/platform.md).
 #
 #   tests/netns/udp_python_can.sh        as root (CI), or as a user allowed user namespaces
+#   CANNULA_PROFILE=debug tests/netns/...  use debug builds (default: release, as .ci/run builds)
 #
 # Checks: frames sent by `cannula can send` are received by python-can and are byte for byte what
 # python-can's pack_message produces; frames sent by python-can are printed by `cannula can dump`
@@ -29,15 +30,21 @@ if [[ "${CANNULA_IN_NETNS:-}" != 1 ]]; then
         python3 -m pip install --quiet python-can msgpack || fail "pip install python-can msgpack failed"
     fi
     cd "$root"
-    cargo build --quiet --bin cannula || fail "cargo build failed"
-    test_bin=$(cargo test --quiet --test can_udp --no-run --message-format=json 2>/dev/null |
+    profile=${CANNULA_PROFILE:-release}
+    case "$profile" in
+        release) cargo_profile=(--release) ;;
+        debug) cargo_profile=() ;;
+        *) fail "CANNULA_PROFILE must be release or debug, not '$profile'" ;;
+    esac
+    cargo build --quiet "${cargo_profile[@]}" --bin cannula || fail "cargo build failed"
+    test_bin=$(cargo test --quiet "${cargo_profile[@]}" --test can_udp --no-run --message-format=json 2>/dev/null |
         python3 -c 'import json,sys
 for line in sys.stdin:
     m = json.loads(line)
     if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "can_udp":
         print(m["executable"])') || fail "building tests/can_udp.rs failed"
     [[ -x "$test_bin" ]] || fail "could not find the can_udp test binary"
-    export CANNULA_BIN="${CANNULA_BIN:-$root/target/debug/cannula}" CANNULA_UDP_TEST_BIN="$test_bin"
+    export CANNULA_BIN="${CANNULA_BIN:-$root/target/$profile/cannula}" CANNULA_UDP_TEST_BIN="$test_bin"
     if [[ $(id -u) == 0 ]]; then
         exec unshare --net env CANNULA_IN_NETNS=1 bash "$0" "$@"
     else
@@ -100,7 +107,8 @@ grep -Eq '^\([0-9]+\.[0-9]{6}\) udp://239\.74\.163\.2:43113 181#010203$' "$work/
 echo "ok: cannula can dump received python-can's frames (29-bit frame skipped)"
 
 # 3. Rust endpoints: round trips, no own echoes.
-CANNULA_NETNS=1 "$CANNULA_UDP_TEST_BIN" --ignored --test-threads=1 >"$work/rust.out" 2>&1 ||
+CANNULA_NETNS=1 "$CANNULA_UDP_TEST_BIN" --ignored --test-threads=1 --nocapture >"$work/rust.out" 2>&1 ||
     fail "tests/can_udp.rs failed: $(cat "$work/rust.out")"
 echo "ok: tests/can_udp.rs ($(grep -o '[0-9]* passed' "$work/rust.out"))"
+grep -h "round trips" "$work/rust.out" || true
 echo "PASS udp_python_can"
