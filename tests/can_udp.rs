@@ -136,3 +136,58 @@ fn bad_datagrams_and_error_frames_are_reported_and_the_bus_keeps_working() {
         Frame::new(0x701, &[0x05]).unwrap()
     );
 }
+
+#[test]
+#[ignore = "needs a private network namespace: tests/netns/udp_python_can.sh"]
+fn datagrams_dropped_by_the_kernel_are_reported() {
+    in_namespace();
+    let g = group(43202);
+    let mut tx = UdpBus::open(g).unwrap();
+    let mut rx = UdpBus::open(g).unwrap();
+    // Far more than the receiving socket's buffer holds while nobody reads.
+    const SENT: u32 = 20_000;
+    let send = |tx: &mut UdpBus, seq: u32| loop {
+        match tx.send(&frame(0x3B0, seq)) {
+            Ok(()) => break,
+            Err(e) if e.kind() == cannula::can::ErrorKind::TxBusy => {
+                thread::sleep(Duration::from_millis(1))
+            }
+            Err(e) => panic!("{e}"),
+        }
+    };
+    for seq in 0..SENT {
+        send(&mut tx, seq);
+    }
+    let (mut received, mut lost, mut last, mut marker_sent) = (0u64, 0u64, None, false);
+    loop {
+        match rx.recv_timeout(Duration::from_millis(200)) {
+            Ok(Some(r)) => {
+                let seq = u32::from_le_bytes(r.frame.data().try_into().unwrap());
+                assert!(
+                    last.is_none_or(|l| seq > l),
+                    "out of order: {seq} after {last:?}"
+                );
+                last = Some(seq);
+                received += 1;
+            }
+            // The kernel tells of drops with the next datagram queued after them.
+            Ok(None) if !marker_sent => {
+                send(&mut tx, SENT);
+                marker_sent = true;
+            }
+            Ok(None) => break,
+            Err(CanError::FramesLost { lost: n, .. }) => lost += n,
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert!(
+        lost > 0,
+        "no drop reported although {received} of {SENT} arrived"
+    );
+    assert_eq!(
+        last,
+        Some(SENT),
+        "the datagram sent after the drops arrived last"
+    );
+    assert_eq!(received + lost, SENT as u64 + 1);
+}

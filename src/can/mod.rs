@@ -6,15 +6,35 @@
 //!   (`udp://239.74.163.2:43113`), for separate processes on machines without kernel CAN.
 //!
 //! Sending and receiving never allocate: frames are `Copy`, buffers are preallocated.
+//!
+//! ```
+//! use std::time::Duration;
+//! use cannula::can::{Bus, BusSpec, ErrorKind, Frame};
+//!
+//! # fn main() -> Result<(), cannula::can::CanError> {
+//! let spec: BusSpec = "inproc:doc".parse()?; // or "vcan0", "udp://239.74.163.2:43113"
+//! let mut master = spec.open()?;
+//! let mut drive = spec.open()?; // same name, same bus
+//! master.send(&"601#4041600000000000".parse().unwrap())?;
+//! match drive.recv_timeout(Duration::from_millis(10)) {
+//!     Ok(Some(rx)) => assert_eq!(rx.frame, Frame::new(0x601, &[0x40, 0x41, 0x60, 0, 0, 0, 0, 0]).unwrap()),
+//!     Ok(None) => unreachable!("timed out"),
+//!     // Bus-off, error-passive, lost frames: reported, and the bus stays usable.
+//!     Err(e) if e.kind() == ErrorKind::BusFault => eprintln!("{e}"),
+//!     Err(e) => return Err(e),
+//! }
+//! # Ok(())
+//! # }
+//! ```
 
 mod error;
 mod error_frame;
 mod frame;
 pub mod inproc;
 pub mod msgpack;
-mod poll;
 pub mod socketcan_bus;
 mod spec;
+mod sys;
 pub mod udp;
 
 use std::time::{Duration, SystemTime, UNIX_EPOCH};

@@ -15,16 +15,14 @@ use std::time::{Duration, Instant};
 
 use socketcan::frame::can_frame_default;
 use socketcan::{CanFilter, CanFrame, CanSocket, Socket, SocketOptions};
-use std::mem::{size_of, size_of_val};
+use std::mem::size_of;
 
-use super::{Bus, CanError, ErrorFrame, Frame, Received, Timestamp};
+use super::{sys, Bus, CanError, ErrorFrame, Frame, Received, Timestamp};
 
 const CAN_EFF_FLAG: u32 = 0x8000_0000;
 const CAN_RTR_FLAG: u32 = 0x4000_0000;
 const CAN_ERR_FLAG: u32 = 0x2000_0000;
 const CAN_SFF_MASK: u32 = 0x7FF;
-/// `SO_RXQ_OVFL` (the same on every Linux architecture).
-const SO_RXQ_OVFL: libc::c_int = 40;
 
 /// An open raw CAN socket on one interface.
 pub struct SocketCanBus {
@@ -71,13 +69,11 @@ impl SocketCanBus {
             "set the 11-bit acceptance filter",
             socket.set_filters(&[CanFilter::new(0, CAN_EFF_FLAG)]),
         )?;
-        // Kernel receive timestamps are better for recording than reading the clock later.
-        setup("enable receive timestamps", socket.set_recv_timestamp(true))?;
-        // Report frames the kernel dropped because we read too slowly, instead of losing them
-        // silently.
+        // Kernel receive timestamps are better for recording than reading the clock later, and
+        // frames the kernel dropped because we read too slowly are reported, not lost silently.
         setup(
-            "enable drop counting",
-            socket.set_socket_option_int(libc::SOL_SOCKET, SO_RXQ_OVFL, 1),
+            "enable receive timestamps and drop counting",
+            sys::enable_timestamps_and_drop_count(socket.as_raw_fd()),
         )?;
         Ok(SocketCanBus {
             socket,
@@ -91,70 +87,23 @@ impl SocketCanBus {
     /// allocating; `Ok(None)` when nothing is waiting.
     fn read_raw(&self) -> io::Result<Option<(libc::can_frame, Timestamp, Option<u32>)>> {
         let mut frame = can_frame_default();
-        let mut iov = libc::iovec {
-            iov_base: (&mut frame as *mut libc::can_frame).cast(),
-            iov_len: size_of::<libc::can_frame>(),
+        // SAFETY: can_frame is plain old data; the byte view lives only for this call.
+        let bytes = unsafe {
+            std::slice::from_raw_parts_mut(
+                (&mut frame as *mut libc::can_frame).cast::<u8>(),
+                size_of::<libc::can_frame>(),
+            )
         };
-        // u64 elements keep the control buffer aligned for cmsghdr.
-        let mut control = [0u64; 16];
-        // SAFETY: an all-zero msghdr is valid; the pointers set below outlive the call.
-        let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
-        msg.msg_iov = &mut iov;
-        msg.msg_iovlen = 1;
-        msg.msg_control = control.as_mut_ptr().cast();
-        msg.msg_controllen = size_of_val(&control) as _;
-        loop {
-            // SAFETY: `msg` describes valid buffers for the frame and the control messages.
-            let n = unsafe { libc::recvmsg(self.socket.as_raw_fd(), &mut msg, libc::MSG_DONTWAIT) };
-            if n < 0 {
-                let e = io::Error::last_os_error();
-                match e.kind() {
-                    io::ErrorKind::WouldBlock => return Ok(None),
-                    io::ErrorKind::Interrupted => continue,
-                    _ => return Err(e),
-                }
-            }
-            if n as usize != size_of::<libc::can_frame>() {
-                return Err(io::Error::new(
-                    io::ErrorKind::InvalidData,
-                    "short or oversized CAN frame from the kernel",
-                ));
-            }
-            break;
+        let Some(info) = sys::recv_msg(self.socket.as_raw_fd(), bytes)? else {
+            return Ok(None);
+        };
+        if info.len != size_of::<libc::can_frame>() {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                "short or oversized CAN frame from the kernel",
+            ));
         }
-        let mut timestamp = None;
-        let mut dropped = None;
-        // SAFETY: the kernel filled `control` with well-formed cmsgs up to msg_controllen; each
-        // payload is read unaligned with the size its type defines.
-        unsafe {
-            let mut cmsg = libc::CMSG_FIRSTHDR(&msg);
-            while !cmsg.is_null() {
-                let data = libc::CMSG_DATA(cmsg);
-                let len = (*cmsg).cmsg_len as usize;
-                match ((*cmsg).cmsg_level, (*cmsg).cmsg_type) {
-                    (libc::SOL_SOCKET, libc::SO_TIMESTAMPNS)
-                        if len >= libc::CMSG_LEN(size_of::<libc::timespec>() as u32) as usize =>
-                    {
-                        let ts: libc::timespec = std::ptr::read_unaligned(data.cast());
-                        timestamp = Some(Timestamp::from_nanos(
-                            (ts.tv_sec as u64).saturating_mul(1_000_000_000) + ts.tv_nsec as u64,
-                        ));
-                    }
-                    (libc::SOL_SOCKET, SO_RXQ_OVFL)
-                        if len >= libc::CMSG_LEN(size_of::<u32>() as u32) as usize =>
-                    {
-                        dropped = Some(std::ptr::read_unaligned(data.cast::<u32>()));
-                    }
-                    _ => {}
-                }
-                cmsg = libc::CMSG_NXTHDR(&msg, cmsg);
-            }
-        }
-        Ok(Some((
-            frame,
-            timestamp.unwrap_or_else(Timestamp::now),
-            dropped,
-        )))
+        Ok(Some((frame, info.timestamp, info.dropped)))
     }
 
     fn io_error(&self, op: &'static str, source: io::Error) -> CanError {
@@ -241,13 +190,12 @@ impl Bus for SocketCanBus {
                 None => match self.read_raw() {
                     Ok(None) => return Ok(None),
                     Ok(Some((raw, timestamp, dropped))) => {
-                        let lost = dropped.map_or(0, |d| d.wrapping_sub(self.dropped));
+                        let lost = sys::newly_dropped(&mut self.dropped, dropped);
                         if lost > 0 {
-                            self.dropped = dropped.unwrap_or(self.dropped);
                             self.pending = Some((raw, timestamp));
                             return Err(CanError::FramesLost {
                                 bus: self.label.clone(),
-                                lost: lost as u64,
+                                lost,
                             });
                         }
                         (raw, timestamp)
@@ -279,7 +227,7 @@ impl Bus for SocketCanBus {
             if left.is_zero() {
                 return Ok(None);
             }
-            super::poll::wait_readable(self.socket.as_raw_fd(), left)
+            sys::wait_readable(self.socket.as_raw_fd(), left)
                 .map_err(|e| self.io_error("poll", e))?;
         }
     }

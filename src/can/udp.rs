@@ -8,6 +8,9 @@
 //! python-can receives its own frames; this bus must not (a CAN controller does not). It sends
 //! from its own socket with an ephemeral port, connected to the group so the kernel fixes the
 //! source address up front, and drops received datagrams whose source is exactly that address.
+//!
+//! Receive timestamps are the kernel's; datagrams the kernel dropped because the socket queue
+//! overflowed are reported as [`CanError::FramesLost`] (with the next datagram, like SocketCAN).
 
 use std::io;
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, UdpSocket};
@@ -18,7 +21,7 @@ use std::time::{Duration, Instant};
 use socket2::{Domain, Protocol, Socket, Type};
 
 use super::msgpack::{self, Decoded, MAX_DATAGRAM_LEN, MAX_ENCODED_LEN};
-use super::{Bus, CanError, Frame, Received, Timestamp};
+use super::{sys, Bus, CanError, Frame, Received, Timestamp};
 
 /// One endpoint on a UDP multicast CAN bus.
 pub struct UdpBus {
@@ -30,6 +33,10 @@ pub struct UdpBus {
     rx_buf: Box<[u8; MAX_DATAGRAM_LEN]>,
     tx_buf: [u8; MAX_ENCODED_LEN],
     unsupported: u64,
+    /// The kernel's running count of datagrams dropped on the receiving socket.
+    dropped: u32,
+    /// A datagram read together with news of a drop: handled after the [`CanError::FramesLost`].
+    pending: Option<(usize, SocketAddr, Timestamp)>,
 }
 
 impl UdpBus {
@@ -69,6 +76,8 @@ impl UdpBus {
         ))?;
         rx.set_nonblocking(true)
             .map_err(fail("set the receiving socket non-blocking"))?;
+        sys::enable_timestamps_and_drop_count(rx.as_raw_fd())
+            .map_err(fail("enable receive timestamps and drop counting"))?;
 
         // Sending socket: TTL 1, loopback on, connected to the group.
         let tx = Socket::new(domain, Type::DGRAM, Some(Protocol::UDP))
@@ -110,6 +119,8 @@ impl UdpBus {
             rx_buf: Box::new([0; MAX_DATAGRAM_LEN]),
             tx_buf: [0; MAX_ENCODED_LEN],
             unsupported: 0,
+            dropped: 0,
+            pending: None,
         })
     }
 
@@ -154,15 +165,35 @@ impl Bus for UdpBus {
 
     fn try_recv(&mut self) -> Result<Option<Received>, CanError> {
         loop {
-            let (n, from) = match self.rx.recv_from(&mut self.rx_buf[..]) {
-                Ok(r) => r,
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => return Ok(None),
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                Err(e) => return Err(self.io_error("receive", e)),
+            let (n, from, timestamp) = match self.pending.take() {
+                Some(p) => p,
+                None => match sys::recv_msg(self.rx.as_raw_fd(), &mut self.rx_buf[..]) {
+                    Ok(None) => return Ok(None),
+                    Ok(Some(info)) => {
+                        let Some(from) = info.from else { continue };
+                        let item = (info.len, from, info.timestamp);
+                        let lost = sys::newly_dropped(&mut self.dropped, info.dropped);
+                        if lost > 0 {
+                            self.pending = Some(item);
+                            return Err(CanError::FramesLost {
+                                bus: self.label.clone(),
+                                lost,
+                            });
+                        }
+                        item
+                    }
+                    Err(e) => return Err(self.io_error("receive", e)),
+                },
             };
-            let timestamp = Timestamp::now();
             if from == self.own {
                 continue;
+            }
+            if n > self.rx_buf.len() {
+                return Err(CanError::Malformed {
+                    bus: self.label.clone(),
+                    from,
+                    reason: "datagram longer than any python-can frame",
+                });
             }
             match msgpack::decode(&self.rx_buf[..n]) {
                 Ok(Decoded::Frame { frame, .. }) => return Ok(Some(Received { frame, timestamp })),
@@ -195,8 +226,7 @@ impl Bus for UdpBus {
             if left.is_zero() {
                 return Ok(None);
             }
-            super::poll::wait_readable(self.rx.as_raw_fd(), left)
-                .map_err(|e| self.io_error("poll", e))?;
+            sys::wait_readable(self.rx.as_raw_fd(), left).map_err(|e| self.io_error("poll", e))?;
         }
     }
 
