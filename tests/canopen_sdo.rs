@@ -371,3 +371,45 @@ fn client_ignores_frames_from_other_nodes() {
     );
     assert!(client.is_busy());
 }
+
+/// Run a transfer between a client and a server to completion, returning the final outcome.
+fn run(client: &mut SdoClient, server: &mut SdoServer, od: &mut MapOd, first: Frame) -> SdoOutcome {
+    let now = Instant::now();
+    let mut request = first;
+    for _ in 0..1000 {
+        let response = server.handle(&request, od).expect("server answers");
+        match client.handle(&response, now).expect("client reacts") {
+            SdoOutcome::Send(next) => request = next,
+            done => return done,
+        }
+    }
+    panic!("transfer did not finish");
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(128))]
+
+    #[test]
+    fn any_value_round_trips_through_download_then_upload(
+        value in proptest::collection::vec(proptest::prelude::any::<u8>(), 1..300),
+        index in 0x2000u16..0x5FFF,
+        sub in proptest::prelude::any::<u8>(),
+    ) {
+        let now = Instant::now();
+        let mut client = SdoClient::new(node(9), Duration::from_millis(50));
+        let mut server = SdoServer::new(node(9));
+        let mut od = MapOd::default();
+        let first = client.download(index, sub, &value, now).unwrap();
+        proptest::prop_assert_eq!(
+            run(&mut client, &mut server, &mut od, first),
+            SdoOutcome::Downloaded { index, sub }
+        );
+        let first = client.upload(index, sub, now).unwrap();
+        proptest::prop_assert_eq!(
+            run(&mut client, &mut server, &mut od, first),
+            SdoOutcome::Uploaded { index, sub, len: value.len() }
+        );
+        proptest::prop_assert_eq!(client.data(), &value[..]);
+        proptest::prop_assert!(!server.is_busy() && !client.is_busy());
+    }
+}

@@ -9,10 +9,10 @@
 //! - [`pdo`]: PDO mapping, the configuration sequence, allocation-free encode/decode.
 //! - [`busload`]: the bus budget of a cyclic configuration, refused above a ceiling.
 
-// pub mod busload;
+pub mod busload;
 pub mod emcy;
 pub mod nmt;
-// pub mod pdo;
+pub mod pdo;
 pub mod sdo;
 pub mod sync;
 

@@ -93,3 +93,63 @@ pub(crate) fn padded(data: &[u8]) -> [u8; 8] {
     out[..n].copy_from_slice(&data[..n]);
     out
 }
+
+/// One planned expedited SDO write (up to 4 bytes), e.g. a step of a configuration sequence.
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+pub struct SdoWrite {
+    pub index: u16,
+    pub sub: u8,
+    len: u8,
+    data: [u8; 4],
+}
+
+impl SdoWrite {
+    /// Write a u8 (also for i8 objects: pass the byte).
+    pub const fn u8(index: u16, sub: u8, value: u8) -> SdoWrite {
+        SdoWrite {
+            index,
+            sub,
+            len: 1,
+            data: [value, 0, 0, 0],
+        }
+    }
+
+    /// Write a u16.
+    pub const fn u16(index: u16, sub: u8, value: u16) -> SdoWrite {
+        let [a, b] = value.to_le_bytes();
+        SdoWrite {
+            index,
+            sub,
+            len: 2,
+            data: [a, b, 0, 0],
+        }
+    }
+
+    /// Write a u32 (also for i32 objects: pass `value as u32`).
+    pub const fn u32(index: u16, sub: u8, value: u32) -> SdoWrite {
+        SdoWrite {
+            index,
+            sub,
+            len: 4,
+            data: value.to_le_bytes(),
+        }
+    }
+
+    /// The bytes to write, little-endian.
+    pub fn data(&self) -> &[u8] {
+        &self.data[..self.len as usize]
+    }
+}
+
+impl std::fmt::Debug for SdoWrite {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SdoWrite(0x{:04X}:{:02X} = [", self.index, self.sub)?;
+        for (i, b) in self.data().iter().enumerate() {
+            if i > 0 {
+                f.write_str(" ")?;
+            }
+            write!(f, "{b:02X}")?;
+        }
+        f.write_str("])")
+    }
+}
