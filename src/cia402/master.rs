@@ -1,0 +1,288 @@
+//! Master side: walk one drive to a target state, supervising every transition with a timeout.
+//!
+//! Sans-IO: the caller passes each statusword it received and the current `Instant`, and sends
+//! the controlword it gets back (by RPDO in the cyclic loop, or by SDO during bring-up).
+
+use std::time::{Duration, Instant};
+
+use super::state::{Controlword, Next, State, Statusword};
+use super::Cia402Error;
+
+/// What the caller should do after [`StateDriver::step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DriveStep {
+    /// The drive is in the target state; keep sending this controlword to hold it.
+    Reached(Controlword),
+    /// Send this controlword and wait for the next statusword.
+    Send(Controlword),
+}
+
+impl DriveStep {
+    pub fn controlword(self) -> Controlword {
+        match self {
+            DriveStep::Reached(cw) | DriveStep::Send(cw) => cw,
+        }
+    }
+}
+
+/// Drives one node toward a target state.
+///
+/// The timeout applies per transition: the clock restarts each time the observed state changes,
+/// so a drive that moves slowly but steadily is not cut off, and the error names the state the
+/// drive is stuck in.
+#[derive(Debug, Clone)]
+pub struct StateDriver {
+    node: u8,
+    target: State,
+    timeout: Duration,
+    observed: Option<State>,
+    since: Option<Instant>,
+    last_sent: Controlword,
+    resets_allowed: u8,
+    resets_left: u8,
+}
+
+impl StateDriver {
+    /// Default number of fault resets a driver tries before it reports the fault.
+    pub const DEFAULT_FAULT_RESETS: u8 = 2;
+
+    pub fn new(node: u8, target: State, timeout: Duration) -> StateDriver {
+        StateDriver {
+            node,
+            target,
+            timeout,
+            observed: None,
+            since: None,
+            last_sent: Controlword(0),
+            resets_allowed: Self::DEFAULT_FAULT_RESETS,
+            resets_left: Self::DEFAULT_FAULT_RESETS,
+        }
+    }
+
+    /// How many fault resets to try while moving toward the target (0: report a fault at once).
+    pub fn with_fault_resets(mut self, resets: u8) -> StateDriver {
+        self.resets_allowed = resets;
+        self.resets_left = resets;
+        self
+    }
+
+    pub fn node(&self) -> u8 {
+        self.node
+    }
+    pub fn target(&self) -> State {
+        self.target
+    }
+    /// The state seen in the last statusword.
+    pub fn observed(&self) -> Option<State> {
+        self.observed
+    }
+    /// The controlword returned by the last step.
+    pub fn last_controlword(&self) -> Controlword {
+        self.last_sent
+    }
+
+    /// Aim at a new target; the transition clock restarts at the next step.
+    pub fn set_target(&mut self, target: State) {
+        if target != self.target {
+            self.target = target;
+            self.since = None;
+            self.resets_left = self.resets_allowed;
+        }
+    }
+
+    /// Feed a statusword received at `now`; returns the controlword to send.
+    pub fn step(&mut self, statusword: u16, now: Instant) -> Result<DriveStep, Cia402Error> {
+        let state = Statusword(statusword)
+            .state()
+            .ok_or(Cia402Error::UnknownState {
+                node: self.node,
+                statusword,
+            })?;
+        if self.observed != Some(state) || self.since.is_none() {
+            self.observed = Some(state);
+            self.since = Some(now);
+        }
+        let since = self.since.unwrap_or(now);
+
+        let next = state.next_toward(self.target, self.last_sent);
+        let step = match next {
+            Next::Reached => {
+                // Hold: keep sending the command that leads into (and keeps) the target.
+                let hold = match self.target {
+                    State::OperationEnabled => Controlword(0x0F),
+                    State::SwitchedOn => Controlword(0x07),
+                    State::ReadyToSwitchOn => Controlword(0x06),
+                    State::QuickStopActive => Controlword(0x02),
+                    _ => Controlword(0x00),
+                };
+                self.resets_left = self.resets_allowed;
+                self.last_sent = hold;
+                return Ok(DriveStep::Reached(hold));
+            }
+            Next::Unreachable => {
+                return Err(Cia402Error::Unreachable {
+                    node: self.node,
+                    from: state,
+                    target: self.target,
+                })
+            }
+            Next::Send(cw) | Next::Wait(cw) => cw,
+        };
+        if state == State::Fault && step.has(Controlword::FAULT_RESET) {
+            if self.resets_left == 0 {
+                return Err(Cia402Error::FaultDuringTransition {
+                    node: self.node,
+                    state,
+                    target: self.target,
+                    statusword,
+                    resets_left: 0,
+                });
+            }
+            self.resets_left -= 1;
+        }
+        let waited = now.saturating_duration_since(since);
+        if waited > self.timeout {
+            return Err(Cia402Error::TransitionTimeout {
+                node: self.node,
+                stuck_in: state,
+                target: self.target,
+                statusword,
+                waited,
+            });
+        }
+        self.last_sent = step;
+        Ok(DriveStep::Send(step))
+    }
+}
+
+/// Supervises a change of mode of operation: 0x6061 must show the requested mode in time.
+#[derive(Debug, Clone, Copy)]
+pub struct ModeWatch {
+    node: u8,
+    requested: i8,
+    started: Instant,
+    timeout: Duration,
+}
+
+impl ModeWatch {
+    pub fn new(node: u8, requested: i8, now: Instant, timeout: Duration) -> ModeWatch {
+        ModeWatch {
+            node,
+            requested,
+            started: now,
+            timeout,
+        }
+    }
+
+    /// `Ok(true)` when the display shows the requested mode, `Ok(false)` while waiting.
+    pub fn check(&self, displayed: i8, now: Instant) -> Result<bool, Cia402Error> {
+        if displayed == self.requested {
+            return Ok(true);
+        }
+        let waited = now.saturating_duration_since(self.started);
+        if waited > self.timeout {
+            return Err(Cia402Error::ModeTimeout {
+                node: self.node,
+                requested: self.requested,
+                displayed,
+                waited,
+            });
+        }
+        Ok(false)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const T: Duration = Duration::from_millis(100);
+
+    #[test]
+    fn walks_to_operation_enabled_and_holds() {
+        let t0 = Instant::now();
+        let mut d = StateDriver::new(3, State::OperationEnabled, T);
+        assert_eq!(
+            d.step(0x0250, t0).unwrap(),
+            DriveStep::Send(Controlword(0x06))
+        );
+        assert_eq!(
+            d.step(0x0231, t0).unwrap(),
+            DriveStep::Send(Controlword(0x07))
+        );
+        assert_eq!(
+            d.step(0x0233, t0).unwrap(),
+            DriveStep::Send(Controlword(0x0F))
+        );
+        assert_eq!(
+            d.step(0x0237, t0).unwrap(),
+            DriveStep::Reached(Controlword(0x0F))
+        );
+    }
+
+    #[test]
+    fn timeout_names_node_and_stuck_state() {
+        let t0 = Instant::now();
+        let mut d = StateDriver::new(4, State::OperationEnabled, T);
+        d.step(0x0250, t0).unwrap();
+        d.step(0x0231, t0 + Duration::from_millis(90)).unwrap();
+        // Still ready to switch on 150 ms after entering it: the clock restarted at 90 ms.
+        d.step(0x0231, t0 + Duration::from_millis(180)).unwrap();
+        let err = d.step(0x0231, t0 + Duration::from_millis(200)).unwrap_err();
+        match &err {
+            Cia402Error::TransitionTimeout {
+                node,
+                stuck_in,
+                target,
+                ..
+            } => {
+                assert_eq!(*node, 4);
+                assert_eq!(*stuck_in, State::ReadyToSwitchOn);
+                assert_eq!(*target, State::OperationEnabled);
+            }
+            e => panic!("wrong error {e:?}"),
+        }
+        let msg = err.to_string();
+        assert!(
+            msg.contains("node 4") && msg.contains("ready to switch on"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn fault_is_reset_with_a_rising_edge_then_gives_up() {
+        let t0 = Instant::now();
+        let mut d = StateDriver::new(1, State::OperationEnabled, T).with_fault_resets(1);
+        d.last_sent = Controlword(0x0F);
+        assert_eq!(d.step(0x0208, t0).unwrap().controlword(), Controlword(0x00));
+        assert_eq!(d.step(0x0208, t0).unwrap().controlword(), Controlword(0x80));
+        assert_eq!(d.step(0x0208, t0).unwrap().controlword(), Controlword(0x00));
+        let err = d.step(0x0208, t0).unwrap_err();
+        assert!(matches!(
+            err,
+            Cia402Error::FaultDuringTransition { node: 1, .. }
+        ));
+    }
+
+    #[test]
+    fn unknown_statusword_is_an_error_not_a_panic() {
+        let mut d = StateDriver::new(2, State::OperationEnabled, T);
+        assert!(matches!(
+            d.step(0x0001, Instant::now()),
+            Err(Cia402Error::UnknownState {
+                node: 2,
+                statusword: 1
+            })
+        ));
+    }
+
+    #[test]
+    fn mode_watch_times_out_with_both_modes() {
+        let t0 = Instant::now();
+        let w = ModeWatch::new(5, 8, t0, T);
+        assert!(!w.check(0, t0).unwrap());
+        assert!(w.check(8, t0).unwrap());
+        let e = w.check(1, t0 + Duration::from_millis(150)).unwrap_err();
+        assert!(e.to_string().contains("mode 8 requested"));
+    }
+}
