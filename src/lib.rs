@@ -6,6 +6,7 @@
 //!   kinematics, Jacobian, strain and elastic-stability limits. Pure functions, no I/O.
 //! - [`can`]: the frame-level bus and its backends (SocketCAN, in-process, UDP multicast).
 //! - [`canopen`]: CiA 301 master and slave protocol logic, sans-IO.
+//! - [`drives`]: the CANopen master of a bus of CiA 402 drives (bring-up, cyclic CSP exchange).
 //! - [`cia402`]: the CiA 402 drive profile (state machine, modes, axis units), sans-IO.
 //! - [`sim`]: simulated CiA 402 drives for tests and the built-in simulator.
 //! - [`cli`]: the subcommands' implementations behind the thin `cannula` binary.
@@ -15,5 +16,6 @@ pub mod canopen;
 pub mod cia402;
 pub mod cli;
 pub mod config;
+pub mod drives;
 pub mod kinematics;
 pub mod sim;

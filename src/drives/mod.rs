@@ -1,0 +1,86 @@
+//! The master side of a CANopen drive network: bring-up of CiA 402 drives over any [`Bus`]
+//! (NMT reset, boot-up, SDO configuration, NMT start, enable) and the per-cycle CSP exchange
+//! the control loop calls every cycle (allocation-free), with faults reported as
+//! [`DriveEvent`]s.
+//!
+//! - [`config`]: [`NetworkConfig`], the timings and limits of one network.
+//! - [`network`]: [`DriveNetwork`], owning the bus and every node's protocol state.
+//! - [`event`]: [`DriveEvent`], what the exchange noticed (EMCY, fault, heartbeat loss, ...).
+//!
+//! [`Bus`]: crate::can::Bus
+
+pub mod config;
+pub mod event;
+pub mod network;
+
+pub use config::{MasterHeartbeat, NetworkConfig};
+pub use event::DriveEvent;
+pub use network::{DriveNetwork, DriveStatus, Phase};
+
+use std::time::Duration;
+
+use crate::can::CanError;
+use crate::canopen::busload::BusLoadError;
+use crate::canopen::sdo::SdoError;
+use crate::cia402::{Cia402Error, State};
+
+/// Why bring-up or the cyclic exchange failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DrivesError {
+    #[error("drive network: {key} is invalid: {rule}")]
+    InvalidConfig { key: &'static str, rule: String },
+    #[error("drive network: {0}")]
+    BusLoad(#[from] BusLoadError),
+    #[error("drive network: could not {action} on the CAN bus: {source}")]
+    Bus {
+        action: &'static str,
+        #[source]
+        source: CanError,
+    },
+    #[error(
+        "drive network: node(s) {missing:?} sent no boot-up within {timeout:?} of the NMT reset"
+    )]
+    BootTimeout { missing: Vec<u8>, timeout: Duration },
+    #[error("drive network: node {node}: {step}: {source}")]
+    Sdo {
+        node: u8,
+        step: &'static str,
+        #[source]
+        source: SdoError,
+    },
+    #[error("drive network: node {node}: {step}: {source}")]
+    Cia402 {
+        node: u8,
+        step: &'static str,
+        #[source]
+        source: Cia402Error,
+    },
+    #[error(
+        "drive network: node {node} not in operation enabled after {waited:?}: {}",
+        match (.state, .statusword) {
+            (Some(s), Some(sw)) => format!("stuck in {s} (statusword 0x{sw:04X})"),
+            _ => "no TPDO (statusword) received from it".to_string(),
+        }
+    )]
+    EnableTimeout {
+        node: u8,
+        state: Option<State>,
+        statusword: Option<u16>,
+        waited: Duration,
+    },
+    #[error("drive network: node {node} reports mode of operation {displayed} in 0x6061, expected {expected}")]
+    WrongMode {
+        node: u8,
+        displayed: i8,
+        expected: i8,
+    },
+    #[error("drive network: node {node} is not part of this network")]
+    UnknownNode { node: u8 },
+    #[error("drive network: {operation} needs phase {needed:?}, the network is {actual:?}")]
+    WrongPhase {
+        operation: &'static str,
+        needed: Phase,
+        actual: Phase,
+    },
+}
