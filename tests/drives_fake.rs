@@ -241,3 +241,40 @@ fn sdo_to_a_missing_object_returns_the_decoded_abort() {
     script.stop.store(true, Ordering::Relaxed);
     handle.join().unwrap();
 }
+
+#[test]
+fn quick_stop_sends_0x02_and_leaves_the_drive_stopped() {
+    let bus = InprocBus::new("fake-quickstop");
+    let mut spy = bus.endpoint_with_capacity(100_000);
+    let script = Arc::new(Script::default());
+    let handle = spawn_slaves(bus.endpoint(), vec![2], script.clone());
+    let mut net = DriveNetwork::new(Box::new(bus), config(&[2])).unwrap();
+    net.bring_up().unwrap();
+    while spy.try_recv().unwrap().is_some() {}
+
+    net.quick_stop_all();
+    let mut events = Vec::new();
+    run_cycles(&mut net, 10, |net, _| {
+        events.extend_from_slice(net.events())
+    });
+    assert_eq!(net.status(0).unwrap().state, Some(State::QuickStopActive));
+    assert!(
+        !events
+            .iter()
+            .any(|e| matches!(e, DriveEvent::TransitionFailed { .. })),
+        "{events:?}"
+    );
+    let mut cws = Vec::new();
+    while let Some(rx) = spy.try_recv().unwrap() {
+        if rx.frame.id() == 0x202 {
+            cws.push(CspCommand::decode(&rx.frame).unwrap().controlword);
+        }
+    }
+    assert!(cws.contains(&0x02), "{cws:?}");
+
+    net.reset_fault(2).unwrap();
+    run_cycles(&mut net, 20, |_, _| {});
+    assert_eq!(net.status(0).unwrap().state, Some(State::OperationEnabled));
+    script.stop.store(true, Ordering::Relaxed);
+    handle.join().unwrap();
+}

@@ -500,6 +500,11 @@ impl DriveNetwork {
     /// The RPDO contents for one drive this cycle.
     fn next_command(&mut self, slot: usize, now: Instant) -> CspCommand {
         let d = &mut self.drives[slot];
+        // A quick stop that has run its course leaves the drive switch on disabled: done.
+        if d.driver.target() == State::QuickStopActive && d.state() == Some(State::SwitchOnDisabled)
+        {
+            d.enable = false;
+        }
         let controlword = match (d.enable, d.statusword) {
             (true, Some(sw)) => match d.driver.step(sw, now) {
                 Ok(DriveStep::Reached(cw) | DriveStep::Send(cw)) => cw.0,
@@ -531,8 +536,8 @@ impl DriveNetwork {
         }
     }
 
-    /// Start resetting a faulted drive (rising edge of bit 7, then shutdown, switch on,
-    /// enable) over the next exchanges; watch [`status`](Self::status) for operation enabled.
+    /// (Re-)enable a drive over the next exchanges: from fault a rising edge of bit 7 first,
+    /// then shutdown, switch on, enable; watch [`status`](Self::status) for operation enabled.
     pub fn reset_fault(&mut self, node: u8) -> Result<(), DrivesError> {
         let slot = self.slot(node)?;
         let timeout = self.config.transition_timeout;
@@ -541,6 +546,24 @@ impl DriveNetwork {
         d.driver_error = None;
         d.enable = true;
         Ok(())
+    }
+
+    /// Quick stop every enabled drive (controlword 0x02 from the next exchange): each brakes
+    /// with its quick-stop deceleration and ends disabled; [`reset_fault`](Self::reset_fault)
+    /// re-enables one.
+    pub fn quick_stop_all(&mut self) {
+        for d in &mut self.drives {
+            if d.enable {
+                d.driver.set_target(State::QuickStopActive);
+            }
+        }
+    }
+
+    /// Stop enabling every drive (disable voltage from the next exchange).
+    pub fn disable_all(&mut self) {
+        for d in &mut self.drives {
+            d.enable = false;
+        }
     }
 
     /// Stop enabling drive `node` (it is sent disable voltage from the next exchange).
