@@ -1,0 +1,228 @@
+//! Runs N simulated nodes on one bus endpoint on their own thread.
+//!
+//! Every received frame goes to every node (each picks what concerns it); time advances at least
+//! every millisecond. Frames the nodes send go out on the bus in the order produced. Frames one
+//! node sends are not looped back to the other nodes of the same runner (they are drives: they
+//! only listen to the master).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use super::config::NodeConfig;
+use super::node::SimNode;
+use super::SimError;
+use crate::can::{Bus, CanError};
+use crate::canopen::nmt::NmtState;
+use crate::cia402::State;
+
+/// How often the nodes' time advances when the bus is quiet.
+const TICK: Duration = Duration::from_millis(1);
+
+/// A fault to inject into a running simulator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Injection {
+    /// The drive faults now with this EMCY code.
+    DriveFault { node: u8, code: u16 },
+    /// The heartbeat of this node stops.
+    StopHeartbeat { node: u8 },
+    /// The node stops answering.
+    Mute { node: u8 },
+    /// Set the response delay (SDO responses and TPDOs).
+    ResponseDelay { node: u8, delay: Duration },
+}
+
+/// What a node looks like from outside, refreshed by the runner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NodeStatus {
+    pub node: u8,
+    pub nmt: NmtState,
+    pub state: State,
+    pub statusword: u16,
+    pub position: i32,
+}
+
+/// The simulator before it runs: nodes and a bus.
+pub struct SimRunner {
+    nodes: Vec<SimNode>,
+    bus: Box<dyn Bus>,
+}
+
+impl SimRunner {
+    /// One node per configuration, all powered on now.
+    pub fn new(bus: Box<dyn Bus>, configs: Vec<NodeConfig>) -> Result<SimRunner, SimError> {
+        let now = Instant::now();
+        let mut nodes: Vec<SimNode> = Vec::with_capacity(configs.len());
+        for cfg in configs {
+            let node = SimNode::new(cfg, now)?;
+            if nodes.iter().any(|n| n.node_id() == node.node_id()) {
+                return Err(SimError::DuplicateNode {
+                    node_id: node.node_id(),
+                });
+            }
+            nodes.push(node);
+        }
+        Ok(SimRunner { nodes, bus })
+    }
+
+    /// Start the simulator thread.
+    pub fn spawn(self) -> Result<SimHandle, SimError> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let status = Arc::new(Mutex::new(Vec::new()));
+        let (tx, rx) = mpsc::channel();
+        let thread = {
+            let stop = stop.clone();
+            let status = status.clone();
+            std::thread::Builder::new()
+                .name("cannula-sim".into())
+                .spawn(move || self.run(&stop, &status, &rx))
+                .map_err(SimError::Thread)?
+        };
+        Ok(SimHandle {
+            stop,
+            status,
+            injections: tx,
+            thread: Some(thread),
+        })
+    }
+
+    /// Run on the current thread until `stop` is set.
+    pub fn run(
+        mut self,
+        stop: &AtomicBool,
+        status: &Mutex<Vec<NodeStatus>>,
+        injections: &mpsc::Receiver<Injection>,
+    ) -> Result<(), SimError> {
+        let mut out = Vec::with_capacity(256);
+        let mut last_tick = Instant::now();
+        let mut last_status = Instant::now() - Duration::from_secs(1);
+        let bus_name = self.bus.name().to_owned();
+        let bus_err = |source: CanError| SimError::Bus {
+            bus: bus_name.clone(),
+            source,
+        };
+        tracing::info!(bus = %bus_name, nodes = self.nodes.len(), "simulated drives running");
+        while !stop.load(Ordering::Relaxed) {
+            while let Ok(inj) = injections.try_recv() {
+                self.inject(inj);
+            }
+            let wait = TICK.saturating_sub(last_tick.elapsed());
+            match self.bus.recv_timeout(wait) {
+                Ok(Some(rx)) => {
+                    let now = Instant::now();
+                    for node in &mut self.nodes {
+                        node.handle(&rx.frame, now, &mut out);
+                    }
+                }
+                Ok(None) => {}
+                Err(e) if e.is_recoverable() => {
+                    tracing::warn!(error = %e, "simulator bus reported an error");
+                }
+                Err(e) => return Err(bus_err(e)),
+            }
+            let now = Instant::now();
+            if now.duration_since(last_tick) >= TICK {
+                last_tick = now;
+                for node in &mut self.nodes {
+                    node.tick(now, &mut out);
+                }
+            }
+            for f in out.drain(..) {
+                match self.bus.send(&f) {
+                    Ok(()) => {}
+                    Err(e) if e.is_recoverable() => {
+                        tracing::warn!(error = %e, frame = ?f, "simulator could not send")
+                    }
+                    Err(e) => return Err(bus_err(e)),
+                }
+            }
+            if now.duration_since(last_status) >= Duration::from_millis(5) {
+                last_status = now;
+                let mut s = status.lock().unwrap_or_else(|e| e.into_inner());
+                s.clear();
+                s.extend(self.nodes.iter().map(|n| NodeStatus {
+                    node: n.node_id(),
+                    nmt: n.nmt_state(),
+                    state: n.state(),
+                    statusword: n.statusword(),
+                    position: n.position(),
+                }));
+            }
+        }
+        tracing::info!(bus = %bus_name, "simulated drives stopped");
+        Ok(())
+    }
+
+    fn inject(&mut self, inj: Injection) {
+        let target = match inj {
+            Injection::DriveFault { node, .. }
+            | Injection::StopHeartbeat { node }
+            | Injection::Mute { node }
+            | Injection::ResponseDelay { node, .. } => node,
+        };
+        let Some(node) = self.nodes.iter_mut().find(|n| n.node_id() == target) else {
+            tracing::warn!(
+                node = target,
+                "fault injection for a node that is not simulated"
+            );
+            return;
+        };
+        match inj {
+            Injection::DriveFault { code, .. } => node.inject_drive_fault(code),
+            Injection::StopHeartbeat { .. } => {
+                node.faults_mut().heartbeat_stop_at = Some(Duration::ZERO)
+            }
+            Injection::Mute { .. } => node.faults_mut().mute_at = Some(Duration::ZERO),
+            Injection::ResponseDelay { delay, .. } => node.faults_mut().response_delay = delay,
+        }
+    }
+}
+
+/// A running simulator; dropping it stops the thread.
+pub struct SimHandle {
+    stop: Arc<AtomicBool>,
+    status: Arc<Mutex<Vec<NodeStatus>>>,
+    injections: mpsc::Sender<Injection>,
+    thread: Option<JoinHandle<Result<(), SimError>>>,
+}
+
+impl SimHandle {
+    /// Inject a fault (takes effect within a millisecond or so).
+    pub fn inject(&self, injection: Injection) {
+        let _ = self.injections.send(injection);
+    }
+
+    /// The nodes as last seen by the runner (refreshed every 5 ms).
+    pub fn status(&self) -> Vec<NodeStatus> {
+        self.status
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    /// Whether the thread has ended (by itself only on a bus error).
+    pub fn is_finished(&self) -> bool {
+        self.thread.as_ref().is_none_or(|t| t.is_finished())
+    }
+
+    /// Stop the thread and return how it ended.
+    pub fn stop(mut self) -> Result<(), SimError> {
+        self.shutdown()
+    }
+
+    fn shutdown(&mut self) -> Result<(), SimError> {
+        self.stop.store(true, Ordering::Relaxed);
+        match self.thread.take() {
+            Some(t) => t.join().unwrap_or(Ok(())),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for SimHandle {
+    fn drop(&mut self) {
+        let _ = self.shutdown();
+    }
+}
