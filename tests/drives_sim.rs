@@ -22,9 +22,23 @@ struct Rig {
 
 /// Six simulated drives (nodes 1-6) and a master on a private in-process bus, brought up.
 fn rig(name: &str, tweak: impl FnOnce(&mut NetworkConfig)) -> Rig {
+    rig_with(name, 0.0, tweak)
+}
+
+/// As [`rig`], with every simulated drive losing frames (both ways) at `drop_rate`.
+fn rig_with(name: &str, drop_rate: f64, tweak: impl FnOnce(&mut NetworkConfig)) -> Rig {
     let bus = InprocBus::new(name);
     let axes = default_axes();
-    let nodes: Vec<NodeConfig> = axes.iter().cloned().map(NodeConfig::new).collect();
+    let nodes: Vec<NodeConfig> = axes
+        .iter()
+        .cloned()
+        .map(|axis| {
+            let mut node = NodeConfig::new(axis);
+            node.faults.drop_rate = drop_rate;
+            node.faults.seed = 7;
+            node
+        })
+        .collect();
     let sim = SimRunner::new(Box::new(bus.endpoint()), nodes)
         .unwrap()
         .spawn()
@@ -130,7 +144,9 @@ fn csp_move_measured_positions_follow_the_targets() {
         t
     };
     let mut max_error = [0i64; 6];
-    let mut trailing = [false; 6];
+    // Cycles in mid-move where the measurement trailed the target, per drive.
+    let mut trailing = [0usize; 6];
+    let moving = 50..steps - 50;
     let mut events = Vec::new();
     let mut next = Instant::now();
     for k in 0..steps + 150 {
@@ -141,9 +157,8 @@ fn csp_move_measured_positions_follow_the_targets() {
             let st = rig.net.status(i).unwrap();
             let e = (st.target_position as i64 - st.actual_position as i64).abs();
             *err = (*err).max(e);
-            // In mid-move the measurement lags behind the target.
-            if k == steps / 2 && st.actual_position < st.target_position {
-                *trail = true;
+            if moving.contains(&k) && st.actual_position < st.target_position {
+                *trail += 1;
             }
         }
         next += CYCLE;
@@ -175,9 +190,13 @@ fn csp_move_measured_positions_follow_the_targets() {
             "drive {i}: max tracking error {}",
             max_error[i]
         );
+        // In motion the measurement lags behind the target (the drive's servo lag); scheduling
+        // jitter can let a drive that extrapolates get ahead now and then, so not every cycle.
         assert!(
+            trailing[i] * 10 >= moving.len() * 6,
+            "drive {i}: trailed in only {} of {} moving cycles",
             trailing[i],
-            "drive {i}: measured position should trail the target in motion"
+            moving.len()
         );
     }
 }
@@ -313,4 +332,22 @@ fn sdo_to_a_missing_object_returns_the_decoded_abort() {
         !events.iter().any(|e| matches!(e, DriveEvent::Fault { .. })),
         "{events:?}"
     );
+}
+
+#[test]
+fn bring_up_and_cycle_survive_lost_frames() {
+    // 2 % of frames lost in each direction: SDO transfers and boot-ups are retried.
+    let mut rig = rig_with("drives-sim-drops", 0.02, |c| c.sdo_retries = 5);
+    assert_eq!(rig.net.phase(), Phase::Running);
+    let start = rig.net.status(0).unwrap().actual_position;
+    let events = cycles(&mut rig.net, 200, |net, k| {
+        net.set_target(0, start + 10 * k as i32)
+    });
+    assert!(
+        !events.iter().any(|e| matches!(e, DriveEvent::Fault { .. })),
+        "{events:?}"
+    );
+    let st = rig.net.status(0).unwrap();
+    assert_eq!(st.state, Some(State::OperationEnabled));
+    assert!(st.actual_position > start + 1500, "{st:?}");
 }

@@ -33,6 +33,8 @@ pub struct NetworkConfig {
     pub boot_timeout: Duration,
     /// How long each SDO response may take.
     pub sdo_timeout: Duration,
+    /// How many times a timed-out SDO transfer is repeated (lost frames) before failing.
+    pub sdo_retries: u8,
     /// How long each CiA 402 transition (and the mode change) may take.
     pub transition_timeout: Duration,
     /// Overall limit for shutdown -> switch on -> enable of all drives.
@@ -46,7 +48,7 @@ pub struct NetworkConfig {
 impl NetworkConfig {
     /// Defaults for `nodes` at `cycle`: drive heartbeat 100 ms watched with 300 ms, master
     /// heartbeat from node 127 every 100 ms watched by the drives with 500 ms, 2 s boot, 100 ms
-    /// SDO, 500 ms per transition, 3 s to enable everything, 1 Mbit/s, 80 % ceiling.
+    /// SDO (2 retries), 500 ms per transition, 3 s to enable everything, 1 Mbit/s, 80 % ceiling.
     pub fn new(nodes: Vec<NodeId>, cycle: Duration) -> NetworkConfig {
         NetworkConfig {
             nodes,
@@ -60,6 +62,7 @@ impl NetworkConfig {
             }),
             boot_timeout: Duration::from_secs(2),
             sdo_timeout: Duration::from_millis(100),
+            sdo_retries: 2,
             transition_timeout: Duration::from_millis(500),
             enable_timeout: Duration::from_secs(3),
             bitrate: 1_000_000,

@@ -607,6 +607,38 @@ impl DriveNetwork {
         }
     }
 
+    /// One blocking SDO transfer, repeated up to `config.sdo_retries` times when the server
+    /// does not answer in time (a lost frame); aborts and protocol errors are not retried.
+    fn sdo_transfer(
+        &mut self,
+        node: u8,
+        index: u16,
+        sub: u8,
+        write: Option<&[u8]>,
+        step: &'static str,
+    ) -> Result<(), DrivesError> {
+        let slot = self.slot(node)?;
+        let mut attempts_left = self.config.sdo_retries;
+        loop {
+            let now = Instant::now();
+            let client = &mut self.drives[slot].sdo;
+            let frame = match write {
+                Some(data) => client.download(index, sub, data, now),
+                None => client.upload(index, sub, now),
+            }
+            .map_err(|source| DrivesError::Sdo { node, step, source })?;
+            self.drives[slot].sdo_done = None;
+            self.send(&frame, "send an SDO request")?;
+            match self.wait_sdo(slot, step) {
+                Err(DrivesError::Sdo {
+                    source: SdoError::Timeout { .. },
+                    ..
+                }) if attempts_left > 0 => attempts_left -= 1,
+                other => return other,
+            }
+        }
+    }
+
     /// Read `index:sub` of `node` by SDO (blocking); copies the value into `out` and returns its
     /// length (longer values are truncated to `out`).
     pub fn sdo_upload(
@@ -616,16 +648,8 @@ impl DriveNetwork {
         sub: u8,
         out: &mut [u8],
     ) -> Result<usize, DrivesError> {
-        let slot = self.slot(node)?;
-        let step = "SDO upload";
-        let frame = self.drives[slot]
-            .sdo
-            .upload(index, sub, Instant::now())
-            .map_err(|source| DrivesError::Sdo { node, step, source })?;
-        self.drives[slot].sdo_done = None;
-        self.send(&frame, "send an SDO request")?;
-        self.wait_sdo(slot, step)?;
-        let data = self.drives[slot].sdo.data();
+        self.sdo_transfer(node, index, sub, None, "SDO upload")?;
+        let data = self.drives[self.slot(node)?].sdo.data();
         let n = data.len().min(out.len());
         out[..n].copy_from_slice(&data[..n]);
         Ok(data.len())
@@ -639,7 +663,7 @@ impl DriveNetwork {
         sub: u8,
         data: &[u8],
     ) -> Result<(), DrivesError> {
-        self.sdo_download_step(node, index, sub, data, "SDO download")
+        self.sdo_transfer(node, index, sub, Some(data), "SDO download")
     }
 
     fn sdo_download_step(
@@ -650,14 +674,7 @@ impl DriveNetwork {
         data: &[u8],
         step: &'static str,
     ) -> Result<(), DrivesError> {
-        let slot = self.slot(node)?;
-        let frame = self.drives[slot]
-            .sdo
-            .download(index, sub, data, Instant::now())
-            .map_err(|source| DrivesError::Sdo { node, step, source })?;
-        self.drives[slot].sdo_done = None;
-        self.send(&frame, "send an SDO request")?;
-        self.wait_sdo(slot, step)
+        self.sdo_transfer(node, index, sub, Some(data), step)
     }
 
     fn sdo_read_u32(&mut self, node: u8, index: u16, sub: u8) -> Result<u32, DrivesError> {
@@ -696,6 +713,7 @@ impl DriveNetwork {
             self.send(&reset, "send NMT reset node")?;
         }
         let deadline = Instant::now() + self.config.boot_timeout;
+        let mut resend_at = Instant::now() + self.config.boot_timeout / 4;
         while self.drives.iter().any(|d| !d.booted) {
             if Instant::now() >= deadline {
                 return Err(DrivesError::BootTimeout {
@@ -707,6 +725,17 @@ impl DriveNetwork {
                         .collect(),
                     timeout: self.config.boot_timeout,
                 });
+            }
+            // A boot-up can be lost like any frame: ask the silent nodes again now and then.
+            if Instant::now() >= resend_at {
+                resend_at += self.config.boot_timeout / 4;
+                for i in 0..self.drives.len() {
+                    if !self.drives[i].booted {
+                        let node = self.drives[i].node;
+                        let reset = NmtRequest::to_node(NmtCommand::ResetNode, node).encode();
+                        self.send(&reset, "send NMT reset node")?;
+                    }
+                }
             }
             self.pump(deadline)?;
         }
