@@ -27,6 +27,22 @@ fn rig(name: &str, tweak: impl FnOnce(&mut NetworkConfig)) -> Rig {
 
 /// As [`rig`], with every simulated drive losing frames (both ways) at `drop_rate`.
 fn rig_with(name: &str, drop_rate: f64, tweak: impl FnOnce(&mut NetworkConfig)) -> Rig {
+    rig_nodes(
+        name,
+        |node| {
+            node.faults.drop_rate = drop_rate;
+            node.faults.seed = 7;
+        },
+        tweak,
+    )
+}
+
+/// As [`rig`], with each simulated node's configuration adjusted by `node_tweak`.
+fn rig_nodes(
+    name: &str,
+    node_tweak: impl Fn(&mut NodeConfig),
+    tweak: impl FnOnce(&mut NetworkConfig),
+) -> Rig {
     let bus = InprocBus::new(name);
     let axes = default_axes();
     let nodes: Vec<NodeConfig> = axes
@@ -34,8 +50,7 @@ fn rig_with(name: &str, drop_rate: f64, tweak: impl FnOnce(&mut NetworkConfig)) 
         .cloned()
         .map(|axis| {
             let mut node = NodeConfig::new(axis);
-            node.faults.drop_rate = drop_rate;
-            node.faults.seed = 7;
+            node_tweak(&mut node);
             node
         })
         .collect();
@@ -350,4 +365,47 @@ fn bring_up_and_cycle_survive_lost_frames() {
     let st = rig.net.status(0).unwrap();
     assert_eq!(st.state, Some(State::OperationEnabled));
     assert!(st.actual_position > start + 1500, "{st:?}");
+}
+
+#[test]
+fn a_target_jump_raises_the_following_error_bit_then_a_following_error_fault() {
+    // Following-error window 5000 counts, tolerated for 40 ms before the drive faults.
+    let mut rig = rig_nodes(
+        "drives-sim-following",
+        |node| node.following_error_timeout_ms = 40,
+        |_| {},
+    );
+    let start = rig.net.status(0).unwrap().actual_position;
+    // 20 mm in one cycle: far beyond the 20 mm/s the stage can do.
+    let events = cycles(&mut rig.net, 100, |net, _| {
+        net.set_target(0, start + 20_000)
+    });
+    let first = |pred: &dyn Fn(&DriveEvent) -> bool| events.iter().position(pred);
+    let bit = first(&|e| matches!(e, DriveEvent::FollowingError { node: 1, .. }));
+    let emcy = first(
+        &|e| matches!(e, DriveEvent::Emcy { node: 1, emcy } if emcy.code == code::FOLLOWING_ERROR),
+    );
+    let fault = first(&|e| matches!(e, DriveEvent::Fault { node: 1, .. }));
+    assert!(
+        bit.is_some() && emcy.is_some() && fault.is_some(),
+        "{events:?}"
+    );
+    assert!(
+        bit < fault,
+        "statusword bit 13 is seen before the fault: {events:?}"
+    );
+    if let Some(DriveEvent::FollowingError {
+        target_position,
+        actual_position,
+        ..
+    }) = bit.map(|i| events[i])
+    {
+        assert_eq!(target_position, start + 20_000);
+        assert!(actual_position < target_position - 5000);
+    }
+    assert_eq!(rig.net.status(0).unwrap().state, Some(State::Fault));
+    assert_eq!(
+        rig.net.status(0).unwrap().last_emcy.unwrap().name(),
+        "following error"
+    );
 }
