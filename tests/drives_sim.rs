@@ -2,6 +2,7 @@
 //! bring-up of the bench's six drives into CSP, a CSP move, a fault mid-move, heartbeat loss,
 //! and SDO aborts.
 
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use cannula::can::inproc::InprocBus;
@@ -18,7 +19,13 @@ struct Rig {
     net: DriveNetwork,
     sim: SimHandle,
     axes: Vec<AxisConfig>,
+    // Last: released after the simulator has stopped.
+    _serial: MutexGuard<'static, ()>,
 }
+
+/// The rigs run one at a time: each is two real-time threads, and the machine is small and
+/// shared, so running them side by side only adds scheduling noise to timing-based behaviour.
+static SERIAL: Mutex<()> = Mutex::new(());
 
 /// Six simulated drives (nodes 1-6) and a master on a private in-process bus, brought up.
 fn rig(name: &str, tweak: impl FnOnce(&mut NetworkConfig)) -> Rig {
@@ -43,6 +50,7 @@ fn rig_nodes(
     node_tweak: impl Fn(&mut NodeConfig),
     tweak: impl FnOnce(&mut NetworkConfig),
 ) -> Rig {
+    let serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let bus = InprocBus::new(name);
     let axes = default_axes();
     let nodes: Vec<NodeConfig> = axes
@@ -67,7 +75,12 @@ fn rig_nodes(
     tweak(&mut config);
     let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
     net.bring_up().unwrap();
-    Rig { net, sim, axes }
+    Rig {
+        net,
+        sim,
+        axes,
+        _serial: serial,
+    }
 }
 
 /// Run `n` cycles at the cycle period; `each(net, i)` sets targets before each exchange.
@@ -362,9 +375,17 @@ fn bring_up_and_cycle_survive_lost_frames() {
         !events.iter().any(|e| matches!(e, DriveEvent::Fault { .. })),
         "{events:?}"
     );
+    // Hold the last target until the stage has arrived (it trails by its lag).
+    let goal = start + 10 * 199;
+    for _ in 0..250 {
+        cycles(&mut rig.net, 1, |net, _| net.set_target(0, goal));
+        if (rig.net.status(0).unwrap().actual_position - goal).abs() < 20 {
+            break;
+        }
+    }
     let st = rig.net.status(0).unwrap();
     assert_eq!(st.state, Some(State::OperationEnabled));
-    assert!(st.actual_position > start + 1500, "{st:?}");
+    assert!((st.actual_position - goal).abs() < 20, "{st:?}");
 }
 
 #[test]

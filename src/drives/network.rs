@@ -83,6 +83,8 @@ struct Drive {
     enable: bool,
     booted: bool,
     statusword: Option<u16>,
+    /// A statusword arrived that the state driver has not seen yet.
+    fresh: bool,
     actual: i32,
     target: i32,
     last_feedback: Option<Instant>,
@@ -180,15 +182,12 @@ impl DriveNetwork {
                 node,
                 sdo: SdoClient::new(node, config.sdo_timeout),
                 sdo_done: None,
-                driver: StateDriver::new(
-                    node.get(),
-                    State::OperationEnabled,
-                    config.transition_timeout,
-                ),
+                driver: state_driver(node.get(), config.transition_timeout),
                 driver_error: None,
                 enable: false,
                 booted: false,
                 statusword: None,
+                fresh: false,
                 actual: 0,
                 target: 0,
                 last_feedback: None,
@@ -343,6 +342,7 @@ impl DriveNetwork {
         let node = d.node.get();
         let before = d.state();
         d.statusword = Some(feedback.statusword);
+        d.fresh = true;
         d.actual = feedback.actual_position;
         d.last_feedback = Some(now);
         let after = d.state();
@@ -505,8 +505,12 @@ impl DriveNetwork {
         {
             d.enable = false;
         }
+        // Step the state driver only on a statusword it has not seen: the answer to a
+        // controlword comes a cycle (or, on a busy bus, more) later, and stepping on stale
+        // statuswords would repeat commands and use up the fault resets before the drive reacts.
+        let fresh = std::mem::take(&mut d.fresh);
         let controlword = match (d.enable, d.statusword) {
-            (true, Some(sw)) => match d.driver.step(sw, now) {
+            (true, Some(sw)) if fresh => match d.driver.step(sw, now) {
                 Ok(DriveStep::Reached(cw) | DriveStep::Send(cw)) => cw.0,
                 Err(error) => {
                     let stuck_in = d.state();
@@ -522,7 +526,7 @@ impl DriveNetwork {
                     0
                 }
             },
-            (true, None) => d.driver.last_controlword().0,
+            (true, _) => d.driver.last_controlword().0,
             // Disable voltage: the safe command for a drive the master does not enable.
             (false, _) => 0,
         };
@@ -542,7 +546,7 @@ impl DriveNetwork {
         let slot = self.slot(node)?;
         let timeout = self.config.transition_timeout;
         let d = &mut self.drives[slot];
-        d.driver = StateDriver::new(node, State::OperationEnabled, timeout);
+        d.driver = state_driver(node, timeout);
         d.driver_error = None;
         d.enable = true;
         Ok(())
@@ -826,6 +830,7 @@ impl DriveNetwork {
             let actual = self.sdo_read_u32(node.get(), 0x6064, 0)? as i32;
             let d = &mut self.drives[slot];
             d.statusword = Some(statusword);
+            d.fresh = true;
             d.actual = actual;
             d.target = actual;
         }
@@ -862,7 +867,7 @@ impl DriveNetwork {
         }
         let timeout = self.config.transition_timeout;
         for d in &mut self.drives {
-            d.driver = StateDriver::new(d.node.get(), State::OperationEnabled, timeout);
+            d.driver = state_driver(d.node.get(), timeout);
             d.driver_error = None;
             d.enable = true;
         }
@@ -913,6 +918,14 @@ impl DriveNetwork {
             }
         }
     }
+}
+
+/// Fault resets (rising edges of bit 7) tried per enable before giving up.
+const FAULT_RESETS: u8 = 3;
+
+/// A state driver toward operation enabled.
+fn state_driver(node: u8, timeout: Duration) -> StateDriver {
+    StateDriver::new(node, State::OperationEnabled, timeout).with_fault_resets(FAULT_RESETS)
 }
 
 /// 0x60C2 (value, power of ten) for a cycle: milliseconds when whole, else 100 µs units.
