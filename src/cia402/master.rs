@@ -37,7 +37,8 @@ pub struct StateDriver {
     timeout: Duration,
     observed: Option<State>,
     since: Option<Instant>,
-    last_sent: Controlword,
+    /// `None` until the first step: what the drive last received is unknown.
+    last_sent: Option<Controlword>,
     resets_allowed: u8,
     resets_left: u8,
 }
@@ -53,7 +54,7 @@ impl StateDriver {
             timeout,
             observed: None,
             since: None,
-            last_sent: Controlword(0),
+            last_sent: None,
             resets_allowed: Self::DEFAULT_FAULT_RESETS,
             resets_left: Self::DEFAULT_FAULT_RESETS,
         }
@@ -76,9 +77,9 @@ impl StateDriver {
     pub fn observed(&self) -> Option<State> {
         self.observed
     }
-    /// The controlword returned by the last step.
+    /// The controlword returned by the last step (0 before the first).
     pub fn last_controlword(&self) -> Controlword {
-        self.last_sent
+        self.last_sent.unwrap_or_default()
     }
 
     /// Aim at a new target; the transition clock restarts at the next step.
@@ -104,7 +105,11 @@ impl StateDriver {
         }
         let since = self.since.unwrap_or(now);
 
-        let next = state.next_toward(self.target, self.last_sent);
+        // Unknown history: assume bit 7 may be high, so a fault reset starts with a 0.
+        let previous = self
+            .last_sent
+            .unwrap_or(Controlword(Controlword::FAULT_RESET));
+        let next = state.next_toward(self.target, previous);
         let step = match next {
             Next::Reached => {
                 // Hold: keep sending the command that leads into (and keeps) the target.
@@ -116,7 +121,7 @@ impl StateDriver {
                     _ => Controlword(0x00),
                 };
                 self.resets_left = self.resets_allowed;
-                self.last_sent = hold;
+                self.last_sent = Some(hold);
                 return Ok(DriveStep::Reached(hold));
             }
             Next::Unreachable => {
@@ -150,7 +155,7 @@ impl StateDriver {
                 waited,
             });
         }
-        self.last_sent = step;
+        self.last_sent = Some(step);
         Ok(DriveStep::Send(step))
     }
 }
@@ -253,7 +258,7 @@ mod tests {
     fn fault_is_reset_with_a_rising_edge_then_gives_up() {
         let t0 = Instant::now();
         let mut d = StateDriver::new(1, State::OperationEnabled, T).with_fault_resets(1);
-        d.last_sent = Controlword(0x0F);
+        // A fresh driver does not know what the drive last received: it sends 0 first.
         assert_eq!(d.step(0x0208, t0).unwrap().controlword(), Controlword(0x00));
         assert_eq!(d.step(0x0208, t0).unwrap().controlword(), Controlword(0x80));
         assert_eq!(d.step(0x0208, t0).unwrap().controlword(), Controlword(0x00));
