@@ -454,3 +454,119 @@ fn response_delay_and_seeded_frame_loss() {
     // Each request and each response is lost with p = 0.3: about half go unanswered.
     assert!((70..=130).contains(&lost), "{lost} of 200 unanswered");
 }
+
+/// The statusword after `d` of simulated time.
+fn settle(b: &mut Bench, d: Duration) -> u16 {
+    for _ in 0..d.as_millis() {
+        b.advance(Duration::from_millis(1));
+    }
+    b.node.statusword()
+}
+
+fn enable_in_mode(b: &mut Bench, mode: u8) {
+    b.write_ok(0x6060, 0, u32::from(mode), 1);
+    for cw in [0x06, 0x07, 0x0F] {
+        b.write_ok(0x6040, 0, cw, 2);
+    }
+    assert_eq!(b.node.state(), State::OperationEnabled);
+}
+
+#[test]
+fn homing_on_current_position_sets_the_home_offset() {
+    let mut b = Bench::new();
+    b.write_ok(0x6098, 0, 37, 1);
+    b.write_ok(0x607C, 0, 1234, 4);
+    enable_in_mode(&mut b, 6);
+    b.write_ok(0x6040, 0, 0x1F, 2);
+    let sw = settle(&mut b, Duration::from_millis(2));
+    assert_eq!(sw & 0x3400, 0x1400, "homing attained and target reached");
+    assert_eq!(b.node.position(), 1234);
+    assert_eq!(b.read_u32(0x6064, 0) as i32, 1234);
+}
+
+#[test]
+fn homing_on_a_switch_moves_there_and_zeroes() {
+    let mut b = Bench::new();
+    b.write_ok(0x6098, 0, 17, 1);
+    enable_in_mode(&mut b, 6);
+    b.write_ok(0x6040, 0, 0x1F, 2);
+    let sw = settle(&mut b, Duration::from_millis(100));
+    assert_eq!(sw & 0x3400, 0, "homing in progress");
+    assert!(
+        b.node.position() < 0,
+        "moving toward the switch at -2000 counts"
+    );
+    let sw = settle(&mut b, Duration::from_millis(1000));
+    assert_eq!(sw & 0x3400, 0x1400, "homing attained");
+    assert_eq!(b.node.position(), 0);
+}
+
+#[test]
+fn unsupported_homing_method_reports_homing_error() {
+    let mut b = Bench::new();
+    b.write_ok(0x6098, 0, 99, 1);
+    enable_in_mode(&mut b, 6);
+    b.write_ok(0x6040, 0, 0x1F, 2);
+    let sw = settle(&mut b, Duration::from_millis(2));
+    assert_eq!(sw & 0x3000, 0x2000, "homing error");
+}
+
+#[test]
+fn profile_position_moves_at_the_profile_velocity() {
+    let mut b = Bench::new();
+    b.write_ok(0x6081, 0, 4_000, 4);
+    b.write_ok(0x6083, 0, 40_000, 4);
+    enable_in_mode(&mut b, 1);
+    b.write_ok(0x607A, 0, 2_000, 4);
+    b.write_ok(0x6040, 0, 0x1F, 2);
+    assert_eq!(
+        b.node.statusword() & 0x1000,
+        0x1000,
+        "set-point acknowledged"
+    );
+    b.write_ok(0x6040, 0, 0x0F, 2);
+    assert_eq!(b.node.statusword() & 0x1000, 0);
+    // 2000 counts at 4000 counts/s with 0.1 s ramps: about 0.6 s.
+    let sw = settle(&mut b, Duration::from_millis(250));
+    assert_eq!(sw & 0x0400, 0, "not there yet");
+    let v = b.read_u32(0x606C, 0) as i32;
+    assert!(v > 3_000 && v <= 4_000, "velocity {v}");
+    let sw = settle(&mut b, Duration::from_millis(600));
+    assert_eq!(sw & 0x0400, 0x0400, "target reached");
+    assert_eq!(b.node.position(), 2_000);
+
+    // A relative move (bit 6) of -500, then halt (bit 8) part-way.
+    b.write_ok(0x607A, 0, (-500i32) as u32, 4);
+    b.write_ok(0x6040, 0, 0x5F, 2);
+    settle(&mut b, Duration::from_millis(100));
+    b.write_ok(0x6040, 0, 0x014F, 2);
+    let sw = settle(&mut b, Duration::from_millis(300));
+    let p = b.node.position();
+    assert!(p > 1_500 && p < 2_000, "halted at {p}");
+    assert_eq!(sw & 0x0400, 0x0400, "halted counts as target reached");
+}
+
+#[test]
+fn lost_master_heartbeat_faults_an_enabled_drive() {
+    let mut b = Bench::new();
+    // Consume node 127's heartbeat with a 100 ms timeout.
+    b.write_ok(0x1016, 1, (127 << 16) | 100, 4);
+    enable_in_mode(&mut b, 8);
+    b.send(f(0x000, &[0x01, ID]));
+    let mut emcy = vec![];
+    for _ in 0..5 {
+        b.send(f(0x77F, &[0x05]));
+        emcy.extend(b.advance(Duration::from_millis(50)));
+    }
+    assert!(emcy.iter().all(|f| f.id() != 0x081), "{emcy:?}");
+    assert_eq!(b.node.state(), State::OperationEnabled);
+    let mut out = vec![];
+    for _ in 0..15 {
+        out.extend(b.advance(Duration::from_millis(10)));
+    }
+    assert!(
+        out.contains(&f(0x081, &[0x30, 0x81, 0x11, 0, 0, 0, 0, 0])),
+        "{out:?}"
+    );
+    assert!(b.node.state().is_fault());
+}

@@ -22,6 +22,8 @@ pub struct Motion {
     /// Commanded (demand) position and velocity, counts and counts/s.
     pub demand: f64,
     pub demand_velocity: f64,
+    /// Acceleration of the demand over the last step, counts/s².
+    pub demand_acceleration: f64,
     /// Measured position and velocity.
     pub actual: f64,
     pub actual_velocity: f64,
@@ -37,6 +39,7 @@ impl Motion {
         Motion {
             demand: position,
             demand_velocity: 0.0,
+            demand_acceleration: 0.0,
             actual: position,
             actual_velocity: 0.0,
             max_velocity,
@@ -64,10 +67,12 @@ impl Motion {
             return;
         }
         let a_step = self.max_acceleration * dt;
+        let v_before = self.demand_velocity;
         match goal {
             Goal::Off => {
                 self.demand = self.actual;
                 self.demand_velocity = 0.0;
+                self.demand_acceleration = 0.0;
                 self.actual_velocity = 0.0;
                 return;
             }
@@ -92,6 +97,7 @@ impl Motion {
             }
         }
         self.demand += self.demand_velocity * dt;
+        self.demand_acceleration = (self.demand_velocity - v_before) / dt;
         if let Goal::Track { position, velocity } = goal {
             // Land exactly on a fixed target reached at rest, instead of dithering around it.
             if velocity == 0.0

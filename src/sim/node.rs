@@ -1192,9 +1192,11 @@ impl Drive {
         if self.software_limit_hit {
             sw |= Statusword::INTERNAL_LIMIT;
         }
+        // Torque (per mille of rated): an inertia-only load, full acceleration = rated torque.
         let m = &self.motion;
-        let torque = if m.max_acceleration > 0.0 {
-            (m.actual_velocity.signum() * 50.0).round()
+        let (_, amax) = self.cfg.axis.count_rate_limits();
+        let torque = if state == State::OperationEnabled || self.dsm.is_enabled() {
+            (1000.0 * m.demand_acceleration / amax).clamp(-1000.0, 1000.0)
         } else {
             0.0
         };
@@ -1210,7 +1212,7 @@ impl Drive {
             0,
             self.following_error.round() as i64,
         );
-        let _ = self.od.set(obj::TORQUE_ACTUAL, 0, torque as i64);
+        let _ = self.od.set(obj::TORQUE_ACTUAL, 0, torque.round() as i64);
     }
 }
 
