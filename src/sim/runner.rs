@@ -97,7 +97,7 @@ impl SimRunner {
     ) -> Result<(), SimError> {
         let mut out = Vec::with_capacity(256);
         let mut last_tick = Instant::now();
-        let mut last_status = Instant::now() - Duration::from_secs(1);
+        let mut last_status: Option<Instant> = None;
         let bus_name = self.bus.name().to_owned();
         let bus_err = |source: CanError| SimError::Bus {
             bus: bus_name.clone(),
@@ -138,8 +138,8 @@ impl SimRunner {
                     Err(e) => return Err(bus_err(e)),
                 }
             }
-            if now.duration_since(last_status) >= Duration::from_millis(5) {
-                last_status = now;
+            if last_status.is_none_or(|t| now.duration_since(t) >= Duration::from_millis(5)) {
+                last_status = Some(now);
                 let mut s = status.lock().unwrap_or_else(|e| e.into_inner());
                 s.clear();
                 s.extend(self.nodes.iter().map(|n| NodeStatus {
