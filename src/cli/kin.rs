@@ -2,9 +2,9 @@
 //! input line, stdin to stdout) and the design check as a table or JSON.
 //!
 //! A bad line gives `{"error": "..."}` on its output line and the next lines are still processed.
-//! `ik` warm-starts each line from the previous line's result unless the line gives `initial`
-//! (a trajectory streams through it like through the control loop); the first line starts from
-//! the home configuration with restarts.
+//! `ik` starts each line from the line's `initial` joints, else warm from the previous line's
+//! result (a trajectory streams through it as through the control loop); the first line, and
+//! any line the local solve cannot reach, goes to a cold solve from a table of seeds.
 
 use std::io::{BufRead, BufWriter, Write};
 use std::path::PathBuf;
@@ -16,6 +16,7 @@ use crate::config::Config;
 use crate::kinematics::forward::roll_of;
 use crate::kinematics::{
     BackbonePoint, DesignCheck, ForwardSolution, IkOptions, IkResult, IkTarget, Joints, Model,
+    SeedTable,
 };
 
 #[derive(Debug, clap::Args)]
@@ -238,11 +239,27 @@ struct IkOut<'a> {
 pub struct IkSession<'m> {
     model: &'m Model,
     last: Option<IkResult>,
+    seeds: Option<SeedTable>,
 }
+
+/// Seeds of cold solves (about 40 ms to build, once, on the first cold line).
+const SEED_SAMPLES: usize = 4096;
 
 impl<'m> IkSession<'m> {
     pub fn new(model: &'m Model) -> Self {
-        IkSession { model, last: None }
+        IkSession {
+            model,
+            last: None,
+            seeds: None,
+        }
+    }
+
+    fn cold(&mut self, target: &IkTarget, options: &IkOptions) -> anyhow::Result<IkResult> {
+        let model = self.model;
+        let seeds = self
+            .seeds
+            .get_or_insert_with(|| model.seed_table(SEED_SAMPLES));
+        Ok(model.inverse_cold(target, seeds, options)?)
     }
 
     /// The output line for one `ik` input line.
@@ -257,36 +274,28 @@ impl<'m> IkSession<'m> {
         let req: IkRequest = serde_json::from_str(line).context("bad input line")?;
         let target = IkTarget::new(req.position_mm, req.direction, req.roll_rad)?;
         let model = self.model;
-        let warm_opts = IkOptions::default();
-        let cold_opts = IkOptions {
-            restarts: 8,
-            ..IkOptions::default()
-        };
-        let result = match (&req.initial, &self.last) {
+        let options = IkOptions::default();
+        let result = match (&req.initial, self.last) {
             (Some(init), _) => {
                 let q = Joints::new(&init.beta_mm, &init.alpha_rad)?;
                 model.check_joints(&q)?;
-                model.inverse(&target, &q, None, &cold_opts)?
-            }
-            (None, Some(last)) => {
-                let warm = model.inverse(
-                    &target,
-                    &last.joints,
-                    Some(last.solution.theta()),
-                    &warm_opts,
-                )?;
-                if warm.reachable {
-                    warm
+                let r = model.inverse(&target, &q, None, &options)?;
+                if r.reachable {
+                    r
                 } else {
-                    let cold = model.inverse(&target, &model.home(), None, &cold_opts)?;
-                    if cold.reachable || cold.position_error_mm < warm.position_error_mm {
-                        cold
-                    } else {
-                        warm
-                    }
+                    better(r, self.cold(&target, &options)?)
                 }
             }
-            (None, None) => model.inverse(&target, &model.home(), None, &cold_opts)?,
+            (None, Some(last)) => {
+                let r =
+                    model.inverse(&target, &last.joints, Some(last.solution.theta()), &options)?;
+                if r.reachable {
+                    r
+                } else {
+                    better(r, self.cold(&target, &options)?)
+                }
+            }
+            (None, None) => self.cold(&target, &options)?,
         };
         self.last = Some(result);
         let out = IkOut {
@@ -301,6 +310,17 @@ impl<'m> IkSession<'m> {
             tip: tip_out(&result.solution),
         };
         Ok(serde_json::to_string(&out)?)
+    }
+}
+
+/// The reachable one, else the one with the smaller position error.
+fn better(a: IkResult, b: IkResult) -> IkResult {
+    if b.reachable && !a.reachable
+        || (a.reachable == b.reachable && b.position_error_mm < a.position_error_mm)
+    {
+        b
+    } else {
+        a
     }
 }
 

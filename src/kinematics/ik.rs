@@ -5,10 +5,14 @@
 use nalgebra::Vector3;
 
 use super::forward::frame_from_direction_roll;
-use super::linalg::cholesky_solve;
+use super::linalg::{cholesky_solve, lu_solve};
 use super::{ForwardSolution, Joints, KinError, Model, MAX_TUBES};
 
 const MAX_JOINTS: usize = 2 * MAX_TUBES;
+/// Travel (2 per tube) and telescoping (2 per pair) constraints.
+const MAX_CONSTRAINTS: usize = 4 * MAX_TUBES - 2;
+/// Joints plus at most one active constraint per extension.
+const KKT: usize = MAX_JOINTS + MAX_TUBES;
 
 /// What the tip should reach: a position, optionally a tangent direction, optionally also the
 /// roll about it (full pose; roll in the convention of [`super::forward::roll_of`]).
@@ -104,8 +108,8 @@ impl Default for IkOptions {
     fn default() -> Self {
         IkOptions {
             max_iterations: 60,
-            position_tolerance_mm: 1e-8,
-            angle_tolerance_rad: 1e-9,
+            position_tolerance_mm: 1e-7,
+            angle_tolerance_rad: 1e-8,
             orientation_weight_mm_per_rad: 20.0,
             initial_damping: 1e-3,
             restarts: 0,
@@ -127,6 +131,45 @@ pub struct IkResult {
     pub direction_error_rad: f64,
     pub roll_error_rad: f64,
     pub iterations: u32,
+}
+
+/// Precomputed configurations spread over the joint space with their tip poses: the seeds of a
+/// cold inverse kinematics solve (built once, off the loop; searching it does not allocate).
+#[derive(Debug, Clone)]
+pub struct SeedTable {
+    entries: Vec<Seed>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Seed {
+    joints: Joints,
+    theta: [f64; MAX_TUBES],
+    position: Vector3<f64>,
+    direction: Vector3<f64>,
+}
+
+impl SeedTable {
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+}
+
+/// How many of the nearest seeds a cold solve tries.
+const COLD_SEEDS: usize = 16;
+
+/// The radical inverse of `k` in `base` (a Halton coordinate in [0, 1)).
+fn halton(mut k: usize, base: usize) -> f64 {
+    let (mut f, mut r) = (1.0, 0.0);
+    while k > 0 {
+        f /= base as f64;
+        r += f * (k % base) as f64;
+        k /= base;
+    }
+    r
 }
 
 /// Residual with up to six rows and its size.
@@ -156,7 +199,7 @@ impl Model {
         };
         if let Some(dir) = target.direction {
             let z = tip.rotation * Vector3::z();
-            res.direction_error = z.angle(&dir);
+            res.direction_error = z.cross(&dir).norm().atan2(z.dot(&dir));
             let e = match target.roll_rad {
                 None => z - dir,
                 Some(roll) => {
@@ -183,6 +226,99 @@ impl Model {
         let eq = self.equilibrium_in(self.regions(q), &q.alpha_rad, Some(warm))?;
         let tip = self.tip_pose(&eq.regions, eq.theta_rad[0]);
         Ok((eq, tip))
+    }
+
+    /// Samples `samples` configurations over the feasible set (a Halton sequence in the unit
+    /// coordinates of [`Model::joints_from_unit`], rotations over a full turn) for cold solves.
+    pub fn seed_table(&self, samples: usize) -> SeedTable {
+        const PRIMES: [usize; 2 * MAX_TUBES] = [2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37];
+        let n = self.n;
+        let mut entries = Vec::with_capacity(samples);
+        for k in 1..=samples {
+            let mut u = [0.0; MAX_TUBES];
+            let mut a = [0.0; MAX_TUBES];
+            for i in 0..n {
+                u[i] = halton(k, PRIMES[i]);
+                a[i] = std::f64::consts::TAU * (halton(k, PRIMES[n + i]) - 0.5);
+            }
+            let q = self.joints_from_unit(&u[..n], &a[..n]);
+            if let Ok(sol) = self.forward(&q, None) {
+                entries.push(Seed {
+                    joints: q,
+                    theta: sol.equilibrium.theta_rad,
+                    position: sol.position(),
+                    direction: sol.direction(),
+                });
+            }
+        }
+        SeedTable { entries }
+    }
+
+    /// A cold solve: the LM run from the seeds nearest the target (in tip position and
+    /// direction), best result kept; stops at the first that reaches the target.
+    pub fn inverse_cold(
+        &self,
+        target: &IkTarget,
+        seeds: &SeedTable,
+        options: &IkOptions,
+    ) -> Result<IkResult, KinError> {
+        let w2 = options.orientation_weight_mm_per_rad.powi(2);
+        let mut best_idx = [usize::MAX; COLD_SEEDS];
+        let mut best_cost = [f64::INFINITY; COLD_SEEDS];
+        for (k, s) in seeds.entries.iter().enumerate() {
+            let mut c = (s.position - target.position_mm).norm_squared();
+            if let Some(d) = target.direction {
+                c += w2 * (s.direction - d).norm_squared();
+            }
+            if c < best_cost[COLD_SEEDS - 1] {
+                let mut j = COLD_SEEDS - 1;
+                while j > 0 && best_cost[j - 1] > c {
+                    best_cost[j] = best_cost[j - 1];
+                    best_idx[j] = best_idx[j - 1];
+                    j -= 1;
+                }
+                best_cost[j] = c;
+                best_idx[j] = k;
+            }
+        }
+        let single = IkOptions {
+            restarts: 0,
+            ..*options
+        };
+        let mut best: Option<IkResult> = None;
+        let mut iterations = 0;
+        for &k in best_idx.iter().filter(|&&k| k != usize::MAX) {
+            let s = &seeds.entries[k];
+            let r = self.inverse_once(target, &s.joints, Some(&s.theta[..self.n]), &single)?;
+            iterations += r.iterations;
+            let better = match &best {
+                None => true,
+                Some(b) => {
+                    r.position_error_mm + r.direction_error_rad
+                        < b.position_error_mm + b.direction_error_rad
+                }
+            };
+            if better {
+                best = Some(r);
+            }
+            if r.reachable {
+                break;
+            }
+        }
+        let home = self.home();
+        let mut result = match best {
+            Some(b) => b,
+            None => self.inverse(target, &home, None, options)?,
+        };
+        if !result.reachable && options.restarts > 0 {
+            let r = self.inverse(target, &home, None, options)?;
+            iterations += r.iterations;
+            if r.reachable || r.position_error_mm < result.position_error_mm {
+                result = r;
+            }
+        }
+        result.iterations = iterations.max(result.iterations);
+        Ok(result)
     }
 
     /// Solves for joints reaching `target`, starting from `initial` (projected onto the feasible
@@ -314,11 +450,7 @@ impl Model {
                 for (i, row) in damped.iter_mut().enumerate().take(nj) {
                     row[i] += lambda * (a[i][i] + 1e-6);
                 }
-                let mut rhs = [0.0; MAX_JOINTS];
-                for i in 0..nj {
-                    rhs[i] = -g[i];
-                }
-                let Some(dq) = cholesky_solve(&damped, nj, &rhs) else {
+                let Some(dq) = self.constrained_step(&damped, &g, &q) else {
                     lambda *= 10.0;
                     continue;
                 };
@@ -377,6 +509,101 @@ impl Model {
             roll_error_rad: res.roll_error,
             iterations,
         })
+    }
+
+    /// The joint constraints as rows `c . beta <= b`: travel bounds, base order, tip order.
+    fn constraints(
+        &self,
+    ) -> (
+        [[f64; MAX_TUBES]; MAX_CONSTRAINTS],
+        [f64; MAX_CONSTRAINTS],
+        usize,
+    ) {
+        let mut c = [[0.0; MAX_TUBES]; MAX_CONSTRAINTS];
+        let mut b = [0.0; MAX_CONSTRAINTS];
+        let mut m = 0;
+        for i in 0..self.n {
+            let t = &self.tubes[i];
+            c[m][i] = 1.0;
+            b[m] = t.extension_max_mm;
+            m += 1;
+            c[m][i] = -1.0;
+            b[m] = -t.extension_min_mm;
+            m += 1;
+            if i + 1 < self.n {
+                // beta_i - beta_i+1 <= 0 and beta_i+1 - beta_i <= L_i - L_i+1.
+                c[m][i] = 1.0;
+                c[m][i + 1] = -1.0;
+                m += 1;
+                c[m][i] = -1.0;
+                c[m][i + 1] = 1.0;
+                b[m] = t.length_mm() - self.tubes[i + 1].length_mm();
+                m += 1;
+            }
+        }
+        (c, b, m)
+    }
+
+    /// The damped Gauss-Newton step `M dq = -g` with the constraints active at `q` that the
+    /// step would break held as equalities (an active set, via the KKT system), so that steps
+    /// slide along the bounds instead of being cut by the projection.
+    fn constrained_step(
+        &self,
+        damped: &[[f64; MAX_JOINTS]; MAX_JOINTS],
+        g: &[f64; MAX_JOINTS],
+        q: &Joints,
+    ) -> Option<[f64; MAX_JOINTS]> {
+        let n = self.n;
+        let nj = 2 * n;
+        let (c, b, m) = self.constraints();
+        let mut active = [0usize; MAX_TUBES];
+        let mut na = 0;
+        let mut rhs = [0.0; MAX_JOINTS];
+        for i in 0..nj {
+            rhs[i] = -g[i];
+        }
+        let mut dq = cholesky_solve(damped, nj, &rhs)?;
+        while na < n {
+            // The most violated constraint among those at their bound.
+            let mut worst = None;
+            let mut worst_rate = 1e-12;
+            for k in 0..m {
+                let slack = b[k] - (0..n).map(|i| c[k][i] * q.beta_mm[i]).sum::<f64>();
+                if slack > 1e-7 || active[..na].contains(&k) {
+                    continue;
+                }
+                let rate: f64 = (0..n).map(|i| c[k][i] * dq[i]).sum();
+                if rate > worst_rate {
+                    worst_rate = rate;
+                    worst = Some(k);
+                }
+            }
+            let Some(k) = worst else { break };
+            active[na] = k;
+            na += 1;
+            let size = nj + na;
+            let mut kkt = [[0.0; KKT]; KKT];
+            let mut r = [[0.0; 1]; KKT];
+            for i in 0..nj {
+                kkt[i][..nj].copy_from_slice(&damped[i][..nj]);
+                r[i][0] = -g[i];
+            }
+            for (row, &k) in active[..na].iter().enumerate() {
+                for i in 0..n {
+                    kkt[nj + row][i] = c[k][i];
+                    kkt[i][nj + row] = c[k][i];
+                }
+            }
+            match lu_solve(&kkt, size, &r, 1) {
+                Some(x) => {
+                    for i in 0..nj {
+                        dq[i] = x[i][0];
+                    }
+                }
+                None => break, // dependent constraints: keep the last step
+            }
+        }
+        Some(dq)
     }
 
     /// A forward solution without the eigenvalue and strain work (for the Jacobian inside LM).

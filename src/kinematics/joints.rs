@@ -56,21 +56,21 @@ impl Joints {
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 #[non_exhaustive]
 pub enum LimitError {
-    #[error("tube {tube}: beta_mm = {beta_mm} is outside its travel [{min_mm}, {max_mm}]")]
+    #[error("tubes[{tube}]: beta_mm = {beta_mm} is outside its travel [{min_mm}, {max_mm}]")]
     Travel {
         tube: usize,
         beta_mm: f64,
         min_mm: f64,
         max_mm: f64,
     },
-    #[error("tube {tube}: beta_mm = {beta_mm} is ahead of tube {outer} around it (beta_mm = {outer_beta_mm}); bases must satisfy beta_{tube} <= beta_{outer}")]
+    #[error("tubes[{tube}]: beta_mm = {beta_mm} is ahead of tubes[{outer}] around it (beta_mm = {outer_beta_mm}); an inner base must not pass the outer one")]
     BaseOrder {
         tube: usize,
         beta_mm: f64,
         outer: usize,
         outer_beta_mm: f64,
     },
-    #[error("tube {tube}: its tip at {tip_mm} mm is behind the tip of tube {outer} around it at {outer_tip_mm} mm")]
+    #[error("tubes[{tube}]: its tip at {tip_mm} mm is behind the tip of tubes[{outer}] around it at {outer_tip_mm} mm")]
     TipOrder {
         tube: usize,
         tip_mm: f64,
@@ -170,6 +170,41 @@ impl Model {
                 q.alpha_rad[i] = 0.0;
             }
         }
+    }
+
+    /// A feasible configuration from unit-interval coordinates: `u[i]` places `beta_i` inside
+    /// the interval the outer tubes leave it (outermost first), so `u` in `[0, 1]^n` covers the
+    /// whole feasible set. Values outside `[0, 1]` are clamped. For sampling and seeding.
+    pub fn joints_from_unit(&self, u: &[f64], alpha: &[f64]) -> Joints {
+        let mut q = Joints {
+            beta_mm: [0.0; MAX_TUBES],
+            alpha_rad: [0.0; MAX_TUBES],
+            n: self.n,
+        };
+        for i in (0..self.n).rev() {
+            let t = &self.tubes[i];
+            let (mut lo, mut hi) = (t.feasible_min_mm, t.feasible_max_mm);
+            if i + 1 < self.n {
+                let outer_beta = q.beta_mm[i + 1];
+                let d = t.length_mm() - self.tubes[i + 1].length_mm();
+                lo = lo.max(outer_beta - d);
+                hi = hi.min(outer_beta);
+            }
+            let f = u.get(i).copied().unwrap_or(0.5);
+            let f = if f.is_finite() {
+                f.clamp(0.0, 1.0)
+            } else {
+                0.5
+            };
+            q.beta_mm[i] = lo + f * (hi.max(lo) - lo);
+            q.alpha_rad[i] = alpha
+                .get(i)
+                .copied()
+                .filter(|a| a.is_finite())
+                .unwrap_or(0.0);
+        }
+        self.clamp_to_feasible(&mut q);
+        q
     }
 
     /// The home configuration: every tube as far forward as the limits allow, no rotation.

@@ -26,7 +26,7 @@ pub mod tubes;
 
 pub use energy::Equilibrium;
 pub use forward::{BackbonePoint, ForwardSolution};
-pub use ik::{IkOptions, IkResult, IkTarget};
+pub use ik::{IkOptions, IkResult, IkTarget, SeedTable, TargetError};
 pub use jacobian::Jacobian;
 pub use joints::{Joints, LimitError};
 pub use regions::{Region, Regions};
