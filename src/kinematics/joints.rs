@@ -96,6 +96,11 @@ impl Model {
                 }
                 .into());
             }
+        }
+        // Telescoping after travel, so a stage out of range is named as such.
+        for i in 0..self.n {
+            let t = &self.tubes[i];
+            let b = q.beta_mm[i];
             if i + 1 < self.n {
                 let o = &self.tubes[i + 1];
                 let bo = q.beta_mm[i + 1];

@@ -1,0 +1,79 @@
+//! The control loop's kinematics calls allocate nothing after setup: forward kinematics, the
+//! equilibrium, the Jacobian, a warm inverse kinematics solve, and a cold solve on a built table.
+//! One test in this binary, so no other test thread allocates while it counts.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use cannula::config::Config;
+use cannula::kinematics::{IkOptions, IkTarget, Joints, Model};
+
+struct Counting;
+
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn hot_path_does_not_allocate() {
+    let (c, _) = Config::load(concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml")).unwrap();
+    let m = Model::from_config(&c).unwrap();
+    let table = m.seed_table(256);
+    let mut q = Joints::new(&[-150.0, -110.0, -70.0], &[0.3, 1.9, -0.7]).unwrap();
+    let mut sol = m.forward(&q, None).unwrap();
+    let opts = IkOptions::default();
+
+    // Sanity: the counter sees allocations.
+    COUNTING.store(true, Ordering::SeqCst);
+    let v: Vec<u8> = Vec::with_capacity(16);
+    drop(v);
+    assert!(ALLOCATIONS.swap(0, Ordering::SeqCst) >= 1);
+
+    let mut reached = 0;
+    for k in 0..200 {
+        q.alpha_rad[1] += 0.002;
+        q.beta_mm[2] -= 0.01;
+        sol = m.forward(&q, Some(sol.theta())).unwrap();
+        let eq = m.equilibrium(&q, Some(sol.theta())).unwrap();
+        let jac = m.jacobian(&q, &sol).unwrap();
+        std::hint::black_box((&eq, &jac));
+        let mut target = IkTarget::from_solution(&sol, k % 2 == 0, false);
+        target.position_mm.y += 0.1;
+        let r = m.inverse(&target, &q, Some(sol.theta()), &opts).unwrap();
+        reached += r.reachable as usize;
+        let mut clamped = r.joints;
+        m.clamp_to_feasible(&mut clamped);
+        m.check_joints(&clamped).unwrap();
+        if k % 50 == 0 {
+            let c = m.inverse_cold(&target, &table, &opts).unwrap();
+            std::hint::black_box(&c);
+        }
+    }
+    COUNTING.store(false, Ordering::SeqCst);
+    assert_eq!(
+        ALLOCATIONS.load(Ordering::SeqCst),
+        0,
+        "allocations on the hot path"
+    );
+    assert!(reached > 150, "warm IK reached only {reached} of 200");
+}
