@@ -1,0 +1,67 @@
+# /hil/lib.sh — helpers for HIL scenarios (busybox sh), loaded by /init's runner before a
+# scenario is sourced. In a scenario:
+#   $HIL_SCENARIO   its name;  $HIL_OUT   its artefact folder (the host sees hil/out/artefacts/NAME)
+#   hil_fail REASON             fail the scenario with a one-line reason (and exit)
+#   hil_step TEXT               note progress in output.log
+#   hil_bus_log_stop            stop the bus logger; sets HIL_CANDUMP_LOG to the complete log
+#   hil_candump_check_format F  fail unless every line of F is a well-formed classic frame
+#   hil_candump_count F ID      number of frames with 11-bit identifier ID (3 hex digits) in F
+#   hil_send ID#DATA            cansend on vcan0, failing the scenario if it fails
+
+HIL_BUS=vcan0
+
+hil_fail() {
+    echo "$*" | head -n 1 >"$HIL_OUT/reason"
+    echo "HIL scenario $HIL_SCENARIO failed: $*"
+    exit 1
+}
+
+hil_step() {
+    echo "--- $(cut -d' ' -f1 /proc/uptime)s $*"
+}
+
+# `candump -l` writes candump-<date>.log into the current folder (the scenario's $HIL_OUT).
+hil_bus_log_start() {
+    candump -l "$HIL_BUS" &
+    HIL_CANDUMP_PID=$!
+    # Let it open its socket before the scenario sends anything.
+    i=0
+    while [ $i -lt 50 ] && ! ls "$HIL_OUT"/candump-*.log >/dev/null 2>&1; do
+        sleep 0.1
+        i=$((i + 1))
+    done
+    ls "$HIL_OUT"/candump-*.log >/dev/null 2>&1 || hil_fail "candump -l $HIL_BUS did not start"
+}
+
+# candump buffers its file; SIGTERM makes it flush and close it.
+hil_bus_log_stop() {
+    [ -n "${HIL_CANDUMP_PID:-}" ] || hil_fail "hil_bus_log_stop: the bus logger is not running"
+    kill -TERM "$HIL_CANDUMP_PID" 2>/dev/null
+    wait "$HIL_CANDUMP_PID"
+    HIL_CANDUMP_PID=
+    for f in "$HIL_OUT"/candump-*.log; do
+        [ -e "$f" ] && mv "$f" "$HIL_OUT/candump.log"
+    done
+    HIL_CANDUMP_LOG=$HIL_OUT/candump.log
+    [ -e "$HIL_CANDUMP_LOG" ] || hil_fail "candump left no log in $HIL_OUT"
+}
+
+# A candump -l line: "(seconds.micros) vcan0 ID#DATA" with a 3-digit standard id and 0-8 data
+# bytes, or "ID#R" / "ID#Rn" for a remote frame.
+HIL_CANDUMP_LINE='^\([0-9]+\.[0-9]{6}\) vcan0 [0-7][0-9A-F]{2}#(([0-9A-F]{2}){0,8}|R[0-8]?)$'
+
+hil_candump_check_format() {
+    bad=$(grep -vcE "$HIL_CANDUMP_LINE" "$1")
+    if [ "$bad" -ne 0 ]; then
+        first=$(grep -vnE "$HIL_CANDUMP_LINE" "$1" | head -n 1)
+        hil_fail "$bad malformed line(s) in $(basename "$1"), first: $first"
+    fi
+}
+
+hil_candump_count() {
+    grep -cE "^\([0-9.]+\) $HIL_BUS $2#" "$1"
+}
+
+hil_send() {
+    cansend "$HIL_BUS" "$1" || hil_fail "cansend $HIL_BUS $1 failed"
+}
