@@ -1,0 +1,144 @@
+#!/usr/bin/env python3
+"""Host-side check of a daemon recording with an independent MCAP reader (PyPI `mcap`).
+
+Checks that the file reads (indexed, through its summary; or linearly with --partial for a
+`.mcap.partial` left by a crash), that the state topic (default /cannula/state) holds one message
+per control cycle: per-channel sequence numbers without gaps or repeats, log times never going
+back, and, when messages are JSON objects with an integer `cycle` field, cycles that step by one.
+With --cycles N the count must be N; with --syncs LOG it must equal the number of SYNC frames in
+that candump log within --tolerance (the first and last cycles may fall outside the recording).
+
+Usage: mcap_state.py FILE [--topic T] [--partial] [--cycles N | --syncs LOG [--tolerance K]]
+Exit status 0 when the file passes, 1 with the first problem on the last line of stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+
+try:
+    from mcap.exceptions import EndOfFile
+    from mcap.reader import NonSeekingReader, make_reader
+except ImportError:  # pragma: no cover - reported to the caller
+    print("mcap check: the PyPI package 'mcap' is not installed (hil/run installs it "
+          "into hil/cache/venv)", file=sys.stderr)
+    sys.exit(1)
+
+SYNC_LINE = re.compile(r"^\(\d+\.\d{6}\) \S+ 080#(?:[0-9A-F]{2})?$")
+
+
+def count_syncs(path: str) -> int:
+    with open(path, encoding="ascii", errors="replace") as f:
+        return sum(1 for line in f if SYNC_LINE.match(line.rstrip("\n")))
+
+
+def read_state(path: str, topic: str, partial: bool, problems: list[str]) -> dict:
+    with open(path, "rb") as f:
+        if partial:
+            reader = NonSeekingReader(f, validate_crcs=True)
+        else:
+            reader = make_reader(f, validate_crcs=True)
+            summary = reader.get_summary()
+            if summary is None:
+                problems.append(f"{path} has no summary (unfinished? use --partial)")
+                return {"messages": 0}
+            topics = {c.topic for c in summary.channels.values()}
+            if topic not in topics:
+                problems.append(f"no channel {topic} in {path} (has: {sorted(topics)})")
+                return {"messages": 0}
+
+        count = 0
+        last_seq: dict[int, int] = {}
+        last_time = None
+        last_cycle = None
+        truncated = False
+        # File order, not the reader's log-time sort: the order written is what is checked.
+        messages = reader.iter_messages(topics=[topic], log_time_order=False)
+        while True:
+            try:
+                _schema, channel, message = next(messages)
+            except StopIteration:
+                break
+            except EndOfFile:
+                if not partial:
+                    raise
+                # A crash leaves no footer: what the complete chunks hold is what survived.
+                truncated = True
+                break
+            count += 1
+            previous = last_seq.get(channel.id)
+            if previous is not None and message.sequence != previous + 1:
+                problems.append(
+                    f"{topic}: sequence {message.sequence} after {previous} "
+                    f"({'gap' if message.sequence > previous else 'repeat or reorder'})"
+                )
+            last_seq[channel.id] = message.sequence
+            if last_time is not None and message.log_time < last_time:
+                problems.append(f"{topic}: log_time {message.log_time} before {last_time}")
+            last_time = message.log_time
+            if channel.message_encoding == "json":
+                try:
+                    body = json.loads(message.data)
+                except ValueError as e:
+                    problems.append(f"{topic}: message {message.sequence} is not JSON: {e}")
+                    continue
+                cycle = body.get("cycle") if isinstance(body, dict) else None
+                if isinstance(cycle, int):
+                    if last_cycle is not None and cycle != last_cycle + 1:
+                        problems.append(f"{topic}: cycle {cycle} after {last_cycle}")
+                    last_cycle = cycle
+    result = {"messages": count}
+    if partial:
+        result["truncated"] = truncated
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("file")
+    parser.add_argument("--topic", default="/cannula/state")
+    parser.add_argument("--partial", action="store_true", help="read linearly, no summary")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--cycles", type=int, help="exact number of cycles expected")
+    group.add_argument("--syncs", metavar="LOG", help="candump log whose SYNCs count the cycles")
+    parser.add_argument("--tolerance", type=int, default=2, help="allowed difference to --syncs")
+    args = parser.parse_args(argv)
+
+    problems: list[str] = []
+    try:
+        summary = read_state(args.file, args.topic, args.partial, problems)
+    except OSError as e:
+        problems.append(f"cannot read {args.file}: {e.strerror}")
+        summary = {"messages": 0}
+    except Exception as e:  # the reader's own errors: a corrupt file is a finding, not a crash
+        problems.append(f"{args.file} is not readable MCAP: {type(e).__name__}: {e}")
+        summary = {"messages": 0}
+
+    count = summary["messages"]
+    if count == 0 and not problems:
+        problems.append(f"no {args.topic} message in {args.file}")
+    if args.cycles is not None and count != args.cycles:
+        problems.append(f"{count} {args.topic} messages for {args.cycles} cycles")
+    if args.syncs:
+        syncs = count_syncs(args.syncs)
+        summary["syncs"] = syncs
+        if abs(count - syncs) > args.tolerance:
+            problems.append(
+                f"{count} {args.topic} messages but {syncs} SYNCs on the bus "
+                f"(tolerance {args.tolerance})"
+            )
+    summary["problems"] = len(problems)
+    print(" ".join(f"{k}={v}" for k, v in summary.items()))
+    for p in problems[:50]:
+        print(f"mcap check: {p}", file=sys.stderr)
+    if problems:
+        print(f"mcap check failed: {problems[0]}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
