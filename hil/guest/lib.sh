@@ -1,3 +1,4 @@
+# shellcheck shell=sh
 # /hil/lib.sh — helpers for HIL scenarios (busybox sh), loaded by /init's runner before a
 # scenario is sourced. In a scenario:
 #   $HIL_SCENARIO   its name;  $HIL_OUT   its artefact folder (the host sees hil/out/artefacts/NAME)
