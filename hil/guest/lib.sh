@@ -2,6 +2,7 @@
 # /hil/lib.sh — helpers for HIL scenarios (busybox sh), loaded by /init's runner before a
 # scenario is sourced. In a scenario:
 #   $HIL_SCENARIO   its name;  $HIL_OUT   its artefact folder (the host sees hil/out/artefacts/NAME)
+#   $HIL_CONFIG     the project's config/ folder (example TOML files), when it has one
 #   hil_fail REASON             fail the scenario with a one-line reason (and exit)
 #   hil_step TEXT               note progress in output.log
 #   hil_bus_log_stop            stop the bus logger; sets HIL_CANDUMP_LOG to the complete log
@@ -9,7 +10,8 @@
 #   hil_candump_count F ID      number of frames with 11-bit identifier ID (3 hex digits) in F
 #   hil_send ID#DATA            cansend on vcan0, failing the scenario if it fails
 
-HIL_BUS=vcan0
+export HIL_BUS=vcan0
+export HIL_CONFIG=/hil/config
 
 hil_fail() {
     echo "$*" | head -n 1 >"$HIL_OUT/reason"
