@@ -345,17 +345,18 @@ impl RecordingFile {
 }
 
 /// Rate limiter for derived topics, on the states' own clock (so replayed or mock-clock runs
-/// decimate the same way).
+/// decimate the same way). Due times advance by whole periods, so the average rate is exact
+/// even when the period is not a multiple of the loop period.
 struct Decimator {
     period_ns: Option<u64>,
-    last_ns: Option<u64>,
+    next_ns: Option<u64>,
 }
 
 impl Decimator {
     fn new(rate_hz: f64) -> Self {
         Decimator {
-            period_ns: (rate_hz > 0.0).then(|| (1e9 / rate_hz) as u64),
-            last_ns: None,
+            period_ns: (rate_hz > 0.0).then(|| ((1e9 / rate_hz) as u64).max(1)),
+            next_ns: None,
         }
     }
 
@@ -363,10 +364,17 @@ impl Decimator {
         let Some(period) = self.period_ns else {
             return false;
         };
-        match self.last_ns {
-            Some(last) if t_ns >= last && t_ns - last < period => false,
+        match self.next_ns {
+            // Not yet due, unless the clock went back past the last emission.
+            Some(next) if t_ns < next && next - t_ns <= period => false,
+            Some(next) if t_ns >= next => {
+                let after = next + period;
+                // After a gap (dropped states, a pause) restart from now instead of bursting.
+                self.next_ns = Some(if after <= t_ns { t_ns + period } else { after });
+                true
+            }
             _ => {
-                self.last_ns = Some(t_ns);
+                self.next_ns = Some(t_ns + period);
                 true
             }
         }
@@ -650,5 +658,33 @@ impl WriterThread {
             stats: self.stats,
         };
         self.write_json(Ch::Recorder, time_ns, &m)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Decimator;
+
+    #[test]
+    fn decimator_keeps_the_average_rate() {
+        let mut d = Decimator::new(30.0);
+        let n = (0..1500u64).filter(|c| d.due(c * 2_000_000)).count();
+        assert_eq!(n, 90);
+        let mut d = Decimator::new(100.0);
+        assert_eq!((0..1500u64).filter(|c| d.due(c * 2_000_000)).count(), 300);
+        let mut off = Decimator::new(0.0);
+        assert!(!off.due(0));
+    }
+
+    #[test]
+    fn decimator_restarts_after_a_gap_or_a_clock_jump() {
+        let mut d = Decimator::new(100.0);
+        assert!(d.due(0));
+        assert!(!d.due(5_000_000));
+        assert!(d.due(1_000_000_000));
+        assert!(!d.due(1_002_000_000));
+        // Back in time by more than a period: emit and restart.
+        assert!(d.due(10_000_000));
+        assert!(!d.due(12_000_000));
     }
 }

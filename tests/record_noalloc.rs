@@ -1,0 +1,93 @@
+//! The loop-side push never allocates: a counting global allocator watches the pushing thread
+//! while it pushes states and CAN frames, both into free slots and into full rings.
+
+mod record_support;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use cannula::record::Recorder;
+use record_support::*;
+
+struct Counting;
+
+thread_local! {
+    // Const-initialised, no destructor: reading it from the allocator never allocates.
+    static WATCHING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if WATCHING.with(|w| w.get()) {
+            ALLOCATIONS.with(|a| a.set(a.get() + 1));
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if WATCHING.with(|w| w.get()) {
+            ALLOCATIONS.with(|a| a.set(a.get() + 1));
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Counting = Counting;
+
+fn watched<R>(f: impl FnOnce() -> R) -> (R, u64) {
+    ALLOCATIONS.with(|a| a.set(0));
+    WATCHING.with(|w| w.set(true));
+    let r = f();
+    WATCHING.with(|w| w.set(false));
+    (r, ALLOCATIONS.with(|a| a.get()))
+}
+
+#[test]
+fn counting_allocator_sees_allocations() {
+    // The harness itself must be able to fail.
+    let (v, n) = watched(|| vec![1u8; 16]);
+    assert_eq!(v.len(), 16);
+    assert!(n >= 1);
+}
+
+#[test]
+fn loop_side_push_does_not_allocate() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    // Small rings, so both paths are exercised: accepted and dropped-and-counted.
+    cfg.state_ring_capacity = 16;
+    cfg.can_ring_capacity = 64;
+    // The writer is held in the backbone callback of the first state until the pushes are
+    // done, so the full-ring path is certainly taken.
+    let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
+    let release_rx = std::sync::Mutex::new(release_rx);
+    let hold: cannula::record::BackboneFn = Box::new(move |_s| {
+        let _ = release_rx.lock().unwrap().recv();
+        Vec::new()
+    });
+    let (recorder, mut rings) = Recorder::start(cfg, Some(hold)).unwrap();
+    let records: Vec<_> = (0..2000u64).map(state).collect();
+    let frames: Vec<_> = (0..2000u64)
+        .flat_map(|c| (0..FRAMES_PER_CYCLE).map(move |k| frame(c, k)))
+        .collect();
+
+    let ((accepted, dropped), allocations) = watched(|| {
+        let mut accepted = 0u64;
+        for (c, s) in records.iter().enumerate() {
+            accepted += rings.push_state(s) as u64;
+            for f in &frames[c * FRAMES_PER_CYCLE..(c + 1) * FRAMES_PER_CYCLE] {
+                accepted += rings.push_can(f) as u64;
+            }
+        }
+        (accepted, rings.state_dropped() + rings.can_dropped())
+    });
+    assert_eq!(allocations, 0, "the loop-side push allocated");
+    assert_eq!(accepted + dropped, 2000 * (1 + FRAMES_PER_CYCLE as u64));
+    assert!(dropped > 0, "the full-ring path was exercised");
+    drop(release_tx);
+    recorder.finish().unwrap();
+}
