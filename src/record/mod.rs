@@ -80,6 +80,9 @@ pub struct RecorderConfig {
     pub compression_threads: u32,
     /// How often the current chunk is closed and the file flushed: the loss window on a crash.
     pub flush_interval: Duration,
+    /// Largest uncompressed chunk before the writer closes it early (bounds the writer's memory;
+    /// normally the flush timer closes chunks first).
+    pub chunk_size_bytes: u64,
     /// `fsync` the file at every flush, so a power loss also loses at most one interval.
     pub sync_on_flush: bool,
     /// Capacity of the state ring, in records (the writer wakes every [`POLL_INTERVAL`]).
@@ -115,6 +118,7 @@ impl RecorderConfig {
             compression: Compression::Zstd,
             compression_threads: 0,
             flush_interval: Duration::from_millis(250),
+            chunk_size_bytes: 4 * 1024 * 1024,
             sync_on_flush: true,
             state_ring_capacity: 1024,
             can_ring_capacity: 16 * 1024,
@@ -139,6 +143,9 @@ impl RecorderConfig {
         }
         if self.async_queue_capacity == 0 {
             return bad("async_queue_capacity", "must be at least 1");
+        }
+        if self.chunk_size_bytes < 1024 {
+            return bad("chunk_size_bytes", "must be at least 1024");
         }
         if self.flush_interval.is_zero() {
             return bad("flush_interval", "must be longer than zero");

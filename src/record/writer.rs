@@ -22,9 +22,6 @@ use super::{
 
 /// How often the recorder's own counters are written.
 const STATS_INTERVAL: Duration = Duration::from_secs(1);
-/// Target uncompressed chunk size: large enough that the flush timer, not the size, usually
-/// closes chunks at 500 Hz, small enough to bound the writer's memory.
-const CHUNK_SIZE: u64 = 4 * 1024 * 1024;
 
 /// The file handle under the MCAP writer: buffered, and `flush` also `fsync`s when asked, so a
 /// chunk closed by the timer survives a power loss, not only a crash.
@@ -130,7 +127,7 @@ pub(super) fn open_recording(
 
     let mut options = mcap::WriteOptions::new()
         .library(format!("cannula/{}", env!("CARGO_PKG_VERSION")))
-        .chunk_size(Some(CHUNK_SIZE))
+        .chunk_size(Some(config.chunk_size_bytes))
         .compression(match config.compression {
             Compression::Zstd => Some(mcap::Compression::Zstd),
             Compression::Lz4 => Some(mcap::Compression::Lz4),
