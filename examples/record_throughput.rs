@@ -1,7 +1,8 @@
 //! Throughput of the MCAP recorder at the controller's load: 500 Hz `/cannula/state`, 13 CAN
 //! frames per cycle, tf at 100 Hz and a 3-tube backbone at 30 Hz.
 //!
-//! `cargo run --release --example record_throughput -- [--seconds N] [--paced] [--compression zstd|lz4|none]`
+//! `cargo run --release --example record_throughput -- [--seconds N] [--paced]
+//! [--compression zstd|lz4|none] [--dir DIR]` (`--dir` keeps the recording, else a temp dir).
 //!
 //! Unpaced (default): pushes N simulated seconds as fast as the writer takes them (the producer
 //! spins on a full ring, which the real loop never does) and prints how many times real time the
@@ -85,6 +86,7 @@ fn main() {
     let mut seconds = 10u64;
     let mut paced = false;
     let mut compression = Compression::Zstd;
+    let mut keep: Option<std::path::PathBuf> = None;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -95,6 +97,7 @@ fn main() {
                     .expect("--seconds N")
             }
             "--paced" => paced = true,
+            "--dir" => keep = Some(args.next().expect("--dir DIR").into()),
             "--compression" => {
                 compression = match args.next().as_deref() {
                     Some("zstd") => Compression::Zstd,
@@ -106,8 +109,8 @@ fn main() {
             other => panic!("unknown argument {other}"),
         }
     }
-    let dir = tempfile::tempdir().expect("temp dir");
-    let mut cfg = RecorderConfig::new(dir.path());
+    let tmp = tempfile::tempdir().expect("temp dir");
+    let mut cfg = RecorderConfig::new(keep.as_deref().unwrap_or(tmp.path()));
     cfg.compression = compression;
     cfg.tube_outer_diameters_mm = vec![0.9, 1.5, 2.2];
     let backbone: cannula::record::BackboneFn = Box::new(|s: &StateRecord| {
@@ -175,6 +178,7 @@ fn main() {
             "unpaced"
         }
     );
+    println!("recording: {}", summary.path.display());
     println!(
         "messages: {total} ({} state, {} can, {} tf, {} backbone)",
         summary.messages["/cannula/state"],

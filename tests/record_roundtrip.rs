@@ -242,3 +242,28 @@ fn dropping_the_recorder_still_finishes_the_file() {
     let msgs = messages(&buf);
     assert_eq!(by_topic(&msgs)[topics::STATE].len(), 10);
 }
+
+#[test]
+fn start_errors_name_the_path_or_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let e = Recorder::start(config(&file.join("runs")), None)
+        .err()
+        .expect("a directory under a file cannot be created")
+        .to_string();
+    assert!(e.contains("a-file/runs"), "{e}");
+    let mut cfg = config(dir.path());
+    cfg.tf_rate_hz = f64::NAN;
+    let e = Recorder::start(cfg, None).err().unwrap().to_string();
+    assert!(e.contains("tf_rate_hz"), "{e}");
+}
+
+#[test]
+fn handles_cross_threads() {
+    fn send<T: Send>() {}
+    fn send_sync<T: Send + Sync + Clone>() {}
+    send::<Recorder>();
+    send::<cannula::record::LoopRecorder>();
+    send_sync::<cannula::record::RecorderHandle>();
+}
