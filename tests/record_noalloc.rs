@@ -75,18 +75,30 @@ fn loop_side_push_does_not_allocate() {
         .flat_map(|c| (0..FRAMES_PER_CYCLE).map(move |k| frame(c, k)))
         .collect();
 
+    let fault = cannula::record::LoopEvent::new(T0_NS, cannula::record::LogLevel::Error, "EMCY");
     let ((accepted, dropped), allocations) = watched(|| {
         let mut accepted = 0u64;
         for (c, s) in records.iter().enumerate() {
             accepted += rings.push_state(s) as u64;
+            if c % 4 == 0 {
+                // The event ring (256) also fills up: 500 events.
+                let e = fault.node((c % 6) as u8).code(c as u32).value(s.max_strain);
+                accepted += rings.push_event(&e) as u64;
+            }
             for f in &frames[c * FRAMES_PER_CYCLE..(c + 1) * FRAMES_PER_CYCLE] {
                 accepted += rings.push_can(f) as u64;
             }
         }
-        (accepted, rings.state_dropped() + rings.can_dropped())
+        (
+            accepted,
+            rings.state_dropped() + rings.can_dropped() + rings.event_dropped(),
+        )
     });
     assert_eq!(allocations, 0, "the loop-side push allocated");
-    assert_eq!(accepted + dropped, 2000 * (1 + FRAMES_PER_CYCLE as u64));
+    assert_eq!(
+        accepted + dropped,
+        2000 * (1 + FRAMES_PER_CYCLE as u64) + 500
+    );
     assert!(dropped > 0, "the full-ring path was exercised");
     drop(release_tx);
     recorder.finish().unwrap();

@@ -3,7 +3,7 @@
 
 mod record_support;
 
-use cannula::record::{topics, LogLevel, Recorder};
+use cannula::record::{topics, LogLevel, LoopEvent, Recorder};
 use record_support::*;
 
 const CYCLES: u64 = 1500; // 3 s at 500 Hz
@@ -38,6 +38,12 @@ fn recording_reads_back_with_every_cycle_and_contiguous_sequences() {
         assert!(rings.push_state(&state(c)));
         for k in 0..FRAMES_PER_CYCLE {
             assert!(rings.push_can(&frame(c, k)));
+        }
+        if c == 900 {
+            let fault = LoopEvent::new(state(c).time_ns, LogLevel::Error, "EMCY")
+                .node(4)
+                .code(0x8611);
+            assert!(rings.push_event(&fault));
         }
         if c == 700 {
             handle.mark("operator note: tip at first target").unwrap();
@@ -145,6 +151,7 @@ fn recording_reads_back_with_every_cycle_and_contiguous_sequences() {
     assert_eq!(find("safety")[0]["level"], 3);
     let modes: Vec<_> = find("control")
         .iter()
+        .filter(|e| e["message"].as_str().unwrap().starts_with("mode"))
         .map(|e| e["message"].clone())
         .collect();
     assert_eq!(
@@ -155,6 +162,19 @@ fn recording_reads_back_with_every_cycle_and_contiguous_sequences() {
         ]
     );
     assert!(find("recorder").is_empty(), "no drops, no drop warnings");
+    let emcy: Vec<_> = events
+        .iter()
+        .filter(|e| e["message"] == "EMCY (node 4, code 0x8611)")
+        .collect();
+    assert_eq!(emcy.len(), 1, "{events:?}");
+    assert_eq!(emcy[0]["level"], 4);
+    assert_eq!(emcy[0]["name"], "control");
+    assert!(emcy[0]["file"]
+        .as_str()
+        .unwrap()
+        .ends_with("record_roundtrip.rs"));
+    let t = T0_NS + 900 * PERIOD_NS;
+    assert_eq!(emcy[0]["timestamp"]["sec"], t / 1_000_000_000);
 
     // Final recorder stats.
     let last = json(topics_map[topics::RECORDER].last().unwrap());

@@ -212,6 +212,8 @@ pub struct RecorderStats {
     pub state_dropped: u64,
     /// CAN records the loop could not push because the ring was full.
     pub can_dropped: u64,
+    /// Loop events the loop could not push because the ring was full.
+    pub event_dropped: u64,
     /// Operator-side messages (commands, events, marks) refused because the queue was full.
     pub async_dropped: u64,
     /// State records written to the file so far.

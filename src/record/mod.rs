@@ -18,6 +18,7 @@
 pub mod messages;
 pub mod recover;
 pub mod schemas;
+pub mod tracing_layer;
 pub mod types;
 mod writer;
 
@@ -31,7 +32,8 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 pub use messages::{LogLevel, RecorderStats};
 pub use types::{
-    CanDirection, CanRecord, DriveSample, StateRecord, TipPose, TubeJoints, MAX_DRIVES, MAX_TUBES,
+    CanDirection, CanRecord, DriveSample, LoopEvent, StateRecord, TipPose, TubeJoints, MAX_DRIVES,
+    MAX_TUBES,
 };
 
 /// Topic names: part of the interface (viewers and review tools select by them).
@@ -89,6 +91,8 @@ pub struct RecorderConfig {
     pub state_ring_capacity: usize,
     /// Capacity of the CAN ring, in frames.
     pub can_ring_capacity: usize,
+    /// Capacity of the loop's event ring, in events.
+    pub event_ring_capacity: usize,
     /// Capacity of the operator-side queue, in messages.
     pub async_queue_capacity: usize,
     /// Rate of `/cannula/backbone` scenes, Hz (0 disables).
@@ -122,6 +126,7 @@ impl RecorderConfig {
             sync_on_flush: true,
             state_ring_capacity: 1024,
             can_ring_capacity: 16 * 1024,
+            event_ring_capacity: 256,
             async_queue_capacity: 4096,
             backbone_rate_hz: 30.0,
             tf_rate_hz: 100.0,
@@ -140,6 +145,9 @@ impl RecorderConfig {
         }
         if self.can_ring_capacity == 0 {
             return bad("can_ring_capacity", "must be at least 1");
+        }
+        if self.event_ring_capacity == 0 {
+            return bad("event_ring_capacity", "must be at least 1");
         }
         if self.async_queue_capacity == 0 {
             return bad("async_queue_capacity", "must be at least 1");
@@ -225,6 +233,7 @@ pub enum RecordError {
 struct DropCounters {
     state: AtomicU64,
     can: AtomicU64,
+    event: AtomicU64,
     asynchronous: AtomicU64,
 }
 
@@ -234,6 +243,7 @@ struct DropCounters {
 pub struct LoopRecorder {
     state: rtrb::Producer<StateRecord>,
     can: rtrb::Producer<CanRecord>,
+    events: rtrb::Producer<LoopEvent>,
     drops: Arc<DropCounters>,
 }
 
@@ -262,6 +272,19 @@ impl LoopRecorder {
         }
     }
 
+    /// Queues an event (fault, limit) for `/cannula/events`; `false` if the ring was full and
+    /// it was dropped (counted).
+    #[inline]
+    pub fn push_event(&mut self, event: &LoopEvent) -> bool {
+        match self.events.push(*event) {
+            Ok(()) => true,
+            Err(rtrb::PushError::Full(_)) => {
+                self.drops.event.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+        }
+    }
+
     /// State records dropped so far because the ring was full.
     pub fn state_dropped(&self) -> u64 {
         self.drops.state.load(Ordering::Relaxed)
@@ -270,6 +293,11 @@ impl LoopRecorder {
     /// CAN records dropped so far because the ring was full.
     pub fn can_dropped(&self) -> u64 {
         self.drops.can.load(Ordering::Relaxed)
+    }
+
+    /// Loop events dropped so far because the ring was full.
+    pub fn event_dropped(&self) -> u64 {
+        self.drops.event.load(Ordering::Relaxed)
     }
 }
 
@@ -416,6 +444,7 @@ impl Recorder {
         config.validate()?;
         let (state_tx, state_rx) = rtrb::RingBuffer::new(config.state_ring_capacity);
         let (can_tx, can_rx) = rtrb::RingBuffer::new(config.can_ring_capacity);
+        let (event_tx, event_rx) = rtrb::RingBuffer::new(config.event_ring_capacity);
         let (tx, rx) = mpsc::sync_channel(config.async_queue_capacity);
         let drops = Arc::new(DropCounters::default());
         let capacity = config.async_queue_capacity;
@@ -423,8 +452,14 @@ impl Recorder {
         let mut file = writer::open_recording(&config, now_ns())?;
         let partial_path = file.partial_path.clone();
         file.write_preamble(&config)?;
-        let state =
-            writer::WriterThread::new(file, &config, backbone, state_rx, can_rx, rx, drops.clone());
+        let state = writer::WriterThread::new(
+            file,
+            &config,
+            backbone,
+            (state_rx, can_rx, event_rx),
+            rx,
+            drops.clone(),
+        );
         let thread = std::thread::Builder::new()
             .name("cannula-recorder".into())
             .spawn(move || state.run())
@@ -440,6 +475,7 @@ impl Recorder {
             LoopRecorder {
                 state: state_tx,
                 can: can_tx,
+                events: event_tx,
                 drops,
             },
         ))

@@ -201,7 +201,8 @@ pub fn recorder_stats() -> Value {
         None,
         json!({
             "timestamp": time(),
-            "state_dropped": count, "can_dropped": count, "async_dropped": count,
+            "state_dropped": count, "can_dropped": count, "event_dropped": count,
+            "async_dropped": count,
             "state_written": count, "can_written": count, "messages_written": count
         }),
         true,

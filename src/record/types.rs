@@ -212,3 +212,103 @@ impl CanRecord {
         &self.data[..(self.len as usize).min(8)]
     }
 }
+
+/// An event raised inside the control loop (a fault, a limit hit), recorded on
+/// `/cannula/events` without allocating: the text is a `&'static str` and the details are
+/// plain numbers, formatted on the writer thread.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopEvent {
+    /// When it happened, ns since the Unix epoch.
+    pub time_ns: u64,
+    pub level: crate::record::LogLevel,
+    /// What happened, e.g. `"EMCY"`, `"following error"`, `"heartbeat lost"`.
+    pub what: &'static str,
+    /// The drive concerned, if any.
+    pub node: Option<u8>,
+    /// A code (EMCY error code, CiA 402 state, ...); 0 when none.
+    pub code: u32,
+    /// A value (the error, the limit), NaN when none.
+    pub value: f64,
+    /// Where in the source it was raised.
+    pub file: &'static str,
+    pub line: u32,
+}
+
+impl LoopEvent {
+    /// An event raised here (the caller's file and line), without details.
+    #[track_caller]
+    pub fn new(time_ns: u64, level: crate::record::LogLevel, what: &'static str) -> Self {
+        let at = std::panic::Location::caller();
+        LoopEvent {
+            time_ns,
+            level,
+            what,
+            node: None,
+            code: 0,
+            value: f64::NAN,
+            file: at.file(),
+            line: at.line(),
+        }
+    }
+
+    pub fn node(self, node: u8) -> Self {
+        LoopEvent {
+            node: Some(node),
+            ..self
+        }
+    }
+
+    pub fn code(self, code: u32) -> Self {
+        LoopEvent { code, ..self }
+    }
+
+    pub fn value(self, value: f64) -> Self {
+        LoopEvent { value, ..self }
+    }
+
+    /// Appends the event's text: `what (node N, code 0xCCCC, value V)`.
+    pub fn describe(&self, out: &mut String) {
+        use std::fmt::Write;
+        out.push_str(self.what);
+        let mut sep = " (";
+        if let Some(n) = self.node {
+            let _ = write!(out, "{sep}node {n}");
+            sep = ", ";
+        }
+        if self.code != 0 {
+            let _ = write!(out, "{sep}code 0x{:04X}", self.code);
+            sep = ", ";
+        }
+        if self.value.is_finite() {
+            let _ = write!(out, "{sep}value {}", self.value);
+            sep = ", ";
+        }
+        if sep == ", " {
+            out.push(')');
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::LogLevel;
+
+    #[test]
+    fn loop_event_text_lists_the_details_given() {
+        let mut s = String::new();
+        LoopEvent::new(0, LogLevel::Error, "EMCY")
+            .node(3)
+            .code(0x8611)
+            .describe(&mut s);
+        assert_eq!(s, "EMCY (node 3, code 0x8611)");
+        s.clear();
+        LoopEvent::new(0, LogLevel::Warning, "overrun").describe(&mut s);
+        assert_eq!(s, "overrun");
+        s.clear();
+        let e = LoopEvent::new(0, LogLevel::Error, "following error").value(2.5);
+        e.describe(&mut s);
+        assert_eq!(s, "following error (value 2.5)");
+        assert!(e.file.ends_with("types.rs") && e.line > 0);
+    }
+}

@@ -16,7 +16,7 @@ use mcap::records::{MessageHeader, Metadata};
 use super::messages::{self, LogLevel, LogMessage, RecorderStats, StatsMessage, Time};
 use super::{
     now_ns, schemas, topics, AsyncMessage, BackboneFn, CanRecord, Compression, DropCounters,
-    RecordError, RecorderConfig, RecordingSummary, StateRecord, MAX_COMPRESSION_THREADS,
+    LoopEvent, RecordError, RecorderConfig, RecordingSummary, StateRecord, MAX_COMPRESSION_THREADS,
     PARTIAL_SUFFIX, POLL_INTERVAL,
 };
 
@@ -378,15 +378,24 @@ impl Decimator {
     }
 }
 
+/// The consumer ends of the loop's rings: states, CAN frames, events.
+pub(super) type LoopRings = (
+    rtrb::Consumer<StateRecord>,
+    rtrb::Consumer<CanRecord>,
+    rtrb::Consumer<LoopEvent>,
+);
+
 pub(super) struct WriterThread {
     file: RecordingFile,
     backbone: Option<BackboneFn>,
     outer_diameters_mm: Vec<f64>,
     state_rx: rtrb::Consumer<StateRecord>,
     can_rx: rtrb::Consumer<CanRecord>,
+    event_rx: rtrb::Consumer<LoopEvent>,
     rx: Receiver<AsyncMessage>,
     drops: Arc<DropCounters>,
     buf: Vec<u8>,
+    text: String,
     flush_interval: Duration,
     tf: Decimator,
     scene: Decimator,
@@ -400,8 +409,7 @@ impl WriterThread {
         file: RecordingFile,
         config: &RecorderConfig,
         backbone: Option<BackboneFn>,
-        state_rx: rtrb::Consumer<StateRecord>,
-        can_rx: rtrb::Consumer<CanRecord>,
+        (state_rx, can_rx, event_rx): LoopRings,
         rx: Receiver<AsyncMessage>,
         drops: Arc<DropCounters>,
     ) -> Self {
@@ -411,9 +419,11 @@ impl WriterThread {
             outer_diameters_mm: config.tube_outer_diameters_mm.clone(),
             state_rx,
             can_rx,
+            event_rx,
             rx,
             drops,
             buf: Vec::with_capacity(4096),
+            text: String::new(),
             flush_interval: config.flush_interval,
             tf: Decimator::new(config.tf_rate_hz),
             scene: Decimator::new(config.backbone_rate_hz),
@@ -508,7 +518,16 @@ impl WriterThread {
 
     fn drain_rings(&mut self) -> Result<(), RecordError> {
         // Bounded passes: a loop pushing faster than we write cannot keep us here forever
-        // (the timers above must still run).
+        // (the timers above must still run). Events first: they explain the states after them.
+        for _ in 0..self.event_rx.slots() {
+            let Ok(e) = self.event_rx.pop() else { break };
+            let mut text = std::mem::take(&mut self.text);
+            text.clear();
+            e.describe(&mut text);
+            let r = self.write_log(e.time_ns, e.level, "control", &text, e.file, e.line);
+            self.text = text;
+            r?;
+        }
         let states = self.state_rx.slots();
         for _ in 0..states {
             let Ok(s) = self.state_rx.pop() else { break };
@@ -601,34 +620,37 @@ impl WriterThread {
         self.write_json(Ch::Events, time_ns, &m)
     }
 
-    fn current_drops(&self) -> (u64, u64, u64) {
-        (
-            self.drops.state.load(Ordering::Relaxed),
-            self.drops.can.load(Ordering::Relaxed),
-            self.drops.asynchronous.load(Ordering::Relaxed),
-        )
+    /// Copies the loop's and the operator side's drop counters into the stats.
+    fn update_drops(&mut self) {
+        self.stats.state_dropped = self.drops.state.load(Ordering::Relaxed);
+        self.stats.can_dropped = self.drops.can.load(Ordering::Relaxed);
+        self.stats.event_dropped = self.drops.event.load(Ordering::Relaxed);
+        self.stats.async_dropped = self.drops.asynchronous.load(Ordering::Relaxed);
     }
 
     /// A warning event for every kind of record dropped since the last report.
     fn report_drops(&mut self) -> Result<(), RecordError> {
-        let (state, can, asynchronous) = self.current_drops();
-        self.stats.state_dropped = state;
-        self.stats.can_dropped = can;
-        self.stats.async_dropped = asynchronous;
+        self.update_drops();
+        let (now, was) = (self.stats, self.reported);
         let kinds = [
             (
                 "state records (ring full)",
-                state,
-                self.reported.state_dropped,
+                now.state_dropped,
+                was.state_dropped,
             ),
-            ("CAN records (ring full)", can, self.reported.can_dropped),
+            ("CAN records (ring full)", now.can_dropped, was.can_dropped),
+            (
+                "loop events (ring full)",
+                now.event_dropped,
+                was.event_dropped,
+            ),
             (
                 "operator messages (queue full)",
-                asynchronous,
-                self.reported.async_dropped,
+                now.async_dropped,
+                was.async_dropped,
             ),
         ];
-        let now = now_ns();
+        let t = now_ns();
         for (what, total, before) in kinds {
             if total > before {
                 let text = format!(
@@ -636,7 +658,7 @@ impl WriterThread {
                     total - before
                 );
                 tracing::warn!("{text}");
-                self.write_log(now, LogLevel::Warning, "recorder", &text, file!(), line!())?;
+                self.write_log(t, LogLevel::Warning, "recorder", &text, file!(), line!())?;
             }
         }
         self.reported = self.stats;
@@ -644,10 +666,7 @@ impl WriterThread {
     }
 
     fn write_stats(&mut self, time_ns: u64) -> Result<(), RecordError> {
-        let (state, can, asynchronous) = self.current_drops();
-        self.stats.state_dropped = state;
-        self.stats.can_dropped = can;
-        self.stats.async_dropped = asynchronous;
+        self.update_drops();
         self.stats.messages_written =
             self.file.messages_written() - self.file.counts[Ch::Recorder as usize];
         let m = StatsMessage {
