@@ -136,6 +136,8 @@ fn main() {
     let cpu0 = cpu_seconds();
     let start = Instant::now();
     let mut spins = 0u64;
+    // Loop-side cost of one cycle's pushes (1 state + 13 frames), ns, preallocated.
+    let mut push_ns: Vec<u32> = Vec::with_capacity(cycles as usize);
     for c in 0..cycles {
         let s = state(c, t0);
         if paced {
@@ -143,10 +145,13 @@ fn main() {
             if let Some(d) = deadline.checked_duration_since(Instant::now()) {
                 std::thread::sleep(d);
             }
+            let frames: [CanRecord; FRAMES] = std::array::from_fn(|k| frame(&s, k));
+            let t = Instant::now();
             rings.push_state(&s);
-            for k in 0..FRAMES {
-                rings.push_can(&frame(&s, k));
+            for f in &frames {
+                rings.push_can(f);
             }
+            push_ns.push(t.elapsed().as_nanos() as u32);
         } else {
             while !rings.push_state(&s) {
                 spins += 1;
@@ -204,6 +209,15 @@ fn main() {
         println!(
             "drops: state {}, can {}",
             summary.stats.state_dropped, summary.stats.can_dropped
+        );
+        push_ns.sort_unstable();
+        let q = |p: f64| push_ns[((push_ns.len() - 1) as f64 * p) as usize];
+        println!(
+            "loop-side push per cycle (1 state + {FRAMES} frames): p50 {} ns, p99 {} ns, p99.9 {} ns, max {} ns",
+            q(0.5),
+            q(0.99),
+            q(0.999),
+            push_ns.last().copied().unwrap_or(0)
         );
     } else {
         // Unpaced, every refused push is retried (and counted by the recorder as a drop).

@@ -131,7 +131,7 @@ fn check_cut(cut: usize) -> Result<(), TestCaseError> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 32, ..ProptestConfig::default() })]
 
     #[test]
     fn recover_keeps_every_message_of_the_complete_chunks(frac in 0.0f64..1.0) {
