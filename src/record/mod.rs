@@ -3,14 +3,17 @@
 //!
 //! Three ways in, by who is calling:
 //! - the control loop holds the [`LoopRecorder`] and pushes fixed-size `Copy` records
-//!   ([`StateRecord`], [`CanRecord`]) into bounded lock-free SPSC rings (`rtrb`). A push never
-//!   blocks and never allocates; when a ring is full the record is dropped and counted, and the
-//!   counts are recorded on `/cannula/recorder` and as warnings on `/cannula/events`.
-//! - tokio tasks and other threads hold a cloneable [`RecorderHandle`] (a bounded channel into the
-//!   writer) for `/cannula/command`, `/cannula/events` and operator marks.
-//! - the writer thread ([`writer`]) drains both, serializes JSON, writes `/cannula/tf` and
-//!   `/cannula/backbone` from the states, closes a chunk every `flush_interval` (the loss window
-//!   after a crash), and on [`Recorder::finish`] writes the summary and renames
+//!   ([`StateRecord`], [`CanRecord`], [`LoopEvent`]) into bounded lock-free SPSC rings
+//!   (`rtrb`). A push never blocks and never allocates; when a ring is full the record is
+//!   dropped and counted, and the counts are recorded on `/cannula/recorder` and as warnings on
+//!   `/cannula/events`.
+//! - tokio tasks and other threads hold a cloneable [`RecorderHandle`] (a bounded channel into
+//!   the writer) for `/cannula/command`, `/cannula/events` and operator marks;
+//!   [`tracing_layer::EventLayer`] forwards the daemon's `tracing` warnings and errors there.
+//! - the writer thread (`writer.rs`) drains both, serializes JSON, writes `/cannula/tf` and
+//!   `/cannula/backbone` from the states (plus an event whenever the state's mode changes, and
+//!   the `/cannula/recorder` counters every second), closes a chunk every `flush_interval` (the
+//!   loss window after a crash), and on [`Recorder::finish`] writes the summary and renames
 //!   `NAME.mcap.partial` to `NAME.mcap`.
 //!
 //! [`recover`] turns a partial file left by a crash into a valid indexed one.
