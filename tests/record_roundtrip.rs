@@ -17,6 +17,7 @@ fn recording_reads_back_with_every_cycle_and_contiguous_sequences() {
     cfg.can_ring_capacity = CYCLES as usize * FRAMES_PER_CYCLE;
     cfg.flush_interval = std::time::Duration::from_millis(20);
     cfg.metadata.insert("mode".into(), "sim".into());
+    cfg.config_json = Some(r#"{"robot":{"name":"bench"},"rate_hz":500}"#.into());
     let (recorder, mut rings) = Recorder::start(cfg, Some(backbone())).unwrap();
     let partial = recorder.partial_path().to_path_buf();
     assert!(partial.to_string_lossy().ends_with("test-run.mcap.partial"));
@@ -217,6 +218,9 @@ fn recording_reads_back_with_every_cycle_and_contiguous_sequences() {
     assert_eq!(meta["cannula"]["mode"], "sim");
     assert_eq!(meta["cannula.config"]["text"], CONFIG_TOML);
     assert_eq!(meta["cannula.config"]["format"], "toml");
+    let resolved: serde_json::Value =
+        serde_json::from_str(&meta["cannula.config"]["json"]).unwrap();
+    assert_eq!(resolved["rate_hz"], 500);
 }
 
 #[test]

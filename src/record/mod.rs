@@ -104,8 +104,11 @@ pub struct RecorderConfig {
     pub tf_rate_hz: f64,
     /// Outer diameter of each tube, innermost first, mm: the line thickness of the backbone.
     pub tube_outer_diameters_mm: Vec<f64>,
-    /// The full configuration text as loaded (TOML), stored in the `cannula.config` metadata.
+    /// The full configuration text as loaded (TOML), stored in the `cannula.config` metadata
+    /// under `text`.
     pub config_toml: String,
+    /// The configuration as resolved (defaults filled in), as JSON, stored under `json`.
+    pub config_json: Option<String>,
     /// More key/values for the `cannula` metadata record (e.g. `"mode": "sim"`).
     pub metadata: BTreeMap<String, String>,
 }
@@ -135,6 +138,7 @@ impl RecorderConfig {
             tf_rate_hz: 100.0,
             tube_outer_diameters_mm: Vec::new(),
             config_toml: String::new(),
+            config_json: None,
             metadata: BTreeMap::new(),
         }
     }
@@ -440,6 +444,9 @@ pub struct Recorder {
 impl Recorder {
     /// Creates `DIR/NAME.mcap.partial`, writes the header, schemas, channels and metadata, and
     /// starts the writer thread. Returns the recorder and the loop's end of the rings.
+    ///
+    /// Does file I/O (and an fsync): from async code call it in `spawn_blocking` or before
+    /// the runtime starts. The same holds for [`Recorder::finish`], which joins the writer.
     pub fn start(
         config: RecorderConfig,
         backbone: Option<BackboneFn>,

@@ -251,6 +251,9 @@ impl RecordingFile {
         let mut cfg = BTreeMap::new();
         cfg.insert("format".into(), "toml".into());
         cfg.insert("text".into(), config.config_toml.clone());
+        if let Some(json) = &config.config_json {
+            cfg.insert("json".into(), json.clone());
+        }
         self.writer
             .write_metadata(&Metadata {
                 name: "cannula.config".into(),
