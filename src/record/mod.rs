@@ -17,6 +17,33 @@
 //!   `NAME.mcap.partial` to `NAME.mcap`.
 //!
 //! [`recover`] turns a partial file left by a crash into a valid indexed one.
+//!
+//! ```
+//! use cannula::record::{LogLevel, LoopEvent, Recorder, RecorderConfig, StateRecord};
+//!
+//! let dir = tempfile::tempdir().unwrap();
+//! let mut config = RecorderConfig::new(dir.path()); // normally "runs"
+//! config.config_toml = "[robot]\nname = \"bench\"\n".into();
+//! config.tube_outer_diameters_mm = vec![0.9, 1.5, 2.2];
+//! let (recorder, mut rings) = Recorder::start(config, None).unwrap();
+//!
+//! // Loop thread, every cycle: fill a record in place and push it (never blocks).
+//! let mut state = StateRecord::EMPTY;
+//! state.cycle = 1;
+//! state.mode = "hold";
+//! assert!(rings.push_state(&state));
+//! rings.push_event(&LoopEvent::new(state.time_ns, LogLevel::Error, "EMCY").node(3).code(0x8611));
+//!
+//! // Operator side (clone the handle into tokio tasks).
+//! let handle = recorder.handle();
+//! handle.command(serde_json::json!({"id": 1, "cmd": "status"}), serde_json::json!({"id": 1, "ok": true})).unwrap();
+//! handle.mark("first target reached").unwrap();
+//!
+//! // Shutdown: drains everything and renames NAME.mcap.partial to NAME.mcap.
+//! let summary = recorder.finish().unwrap();
+//! assert_eq!(summary.messages["/cannula/state"], 1);
+//! assert!(summary.path.extension().unwrap() == "mcap");
+//! ```
 
 pub mod messages;
 pub mod recover;
