@@ -291,3 +291,37 @@ fn handles_cross_threads() {
     send::<cannula::record::LoopRecorder>();
     send_sync::<cannula::record::RecorderHandle>();
 }
+
+#[test]
+fn a_panicking_backbone_callback_stops_only_the_backbone() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.state_ring_capacity = 200;
+    let flaky: cannula::record::BackboneFn = Box::new(|s: &cannula::record::StateRecord| {
+        if s.cycle >= 50 {
+            panic!("equilibrium did not converge");
+        }
+        vec![vec![[0.0, 0.0, 0.0], [0.0, 0.0, 10.0]]]
+    });
+    let (recorder, mut rings) = Recorder::start(cfg, Some(flaky)).unwrap();
+    for c in 0..200 {
+        rings.push_state(&state(c));
+    }
+    let summary = recorder.finish().unwrap();
+    assert_eq!(summary.messages[topics::STATE], 200);
+    // Scenes at 30 Hz of state time: cycles 0, 17, 34; the call at cycle 50 (100 ms) panics.
+    assert_eq!(summary.messages[topics::BACKBONE], 3);
+    let buf = std::fs::read(&summary.path).unwrap();
+    let msgs = messages(&buf);
+    let errors: Vec<_> = by_topic(&msgs)[topics::EVENTS]
+        .iter()
+        .map(|m| json(m))
+        .filter(|e| e["level"] == 4)
+        .collect();
+    assert_eq!(errors.len(), 1, "{errors:?}");
+    let text = errors[0]["message"].as_str().unwrap();
+    assert!(
+        text.contains("equilibrium did not converge") && text.contains("cycle 50"),
+        "{text}"
+    );
+}

@@ -582,9 +582,37 @@ impl WriterThread {
             self.write_json(Ch::Tf, s.time_ns, &tf)?;
         }
         if self.backbone.is_some() && self.scene.due(s.time_ns) {
-            let tubes = (self.backbone.as_ref().expect("checked above"))(s);
-            let scene = messages::backbone_scene(s.time_ns, &tubes, &self.outer_diameters_mm);
-            self.write_json(Ch::Backbone, s.time_ns, &scene)?;
+            let f = self.backbone.as_ref().expect("checked above");
+            // A panicking kinematics callback must not end the recording of the run: the
+            // backbone topic stops, with an error event saying why, and everything else goes on.
+            match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(s))) {
+                Ok(tubes) => {
+                    let scene =
+                        messages::backbone_scene(s.time_ns, &tubes, &self.outer_diameters_mm);
+                    self.write_json(Ch::Backbone, s.time_ns, &scene)?;
+                }
+                Err(panic) => {
+                    self.backbone = None;
+                    let why = panic
+                        .downcast_ref::<&str>()
+                        .map(|m| m.to_string())
+                        .or_else(|| panic.downcast_ref::<String>().cloned())
+                        .unwrap_or_else(|| "unknown panic".into());
+                    let text = format!(
+                        "backbone callback panicked at cycle {} ({why}); /cannula/backbone stops",
+                        s.cycle
+                    );
+                    tracing::error!("{text}");
+                    self.write_log(
+                        s.time_ns,
+                        LogLevel::Error,
+                        "recorder",
+                        &text,
+                        file!(),
+                        line!(),
+                    )?;
+                }
+            }
         }
         Ok(())
     }
