@@ -20,6 +20,8 @@ enum Command {
     Sim(cannula::cli::sim::SimArgs),
     /// CAN bus tools: dump and send frames on any bus (candump/cansend notation).
     Can(cannula::cli::can::CanArgs),
+    /// Turn a recording left by a crash (NAME.mcap.partial) into a valid NAME.mcap.
+    Recover(cannula::cli::recover::RecoverArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -42,5 +44,6 @@ fn main() -> anyhow::Result<()> {
         Command::Kin(args) => cannula::cli::kin::run(args),
         Command::Sim(args) => cannula::cli::sim::run(args),
         Command::Can(args) => cannula::cli::can::run(args),
+        Command::Recover(args) => cannula::cli::recover::run(args),
     }
 }

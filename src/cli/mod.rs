@@ -2,4 +2,5 @@
 
 pub mod can;
 pub mod kin;
+pub mod recover;
 pub mod sim;
