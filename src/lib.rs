@@ -8,6 +8,7 @@
 //! - [`canopen`]: CiA 301 master and slave protocol logic, sans-IO.
 //! - [`cia402`]: the CiA 402 drive profile (state machine, modes, axis units), sans-IO.
 //! - [`sim`]: simulated CiA 402 drives for tests and the built-in simulator.
+//! - [`server`]: the operator interface (JSON lines over a Unix socket and loopback TCP).
 //! - [`cli`]: the subcommands' implementations behind the thin `cannula` binary.
 
 pub mod can;
@@ -16,4 +17,5 @@ pub mod cia402;
 pub mod cli;
 pub mod config;
 pub mod kinematics;
+pub mod server;
 pub mod sim;
