@@ -48,16 +48,7 @@ impl<C: Controller> Server<C> {
             ),
             None => None,
         };
-        let shared = Arc::new(Shared {
-            limits: ParseLimits {
-                tube_count: controller.tube_count(),
-                max_subscribe_hz: config.max_subscribe_hz,
-            },
-            controller,
-            max_line_bytes: config.max_line_bytes,
-            jog_timeout: Duration::from_millis(config.jog_timeout_ms),
-            token,
-        });
+        let shared = Arc::new(shared_state(config, controller, token));
         tracing::info!(socket = %config.socket_path.display(), tcp = ?tcp_addr, "operator interface listening");
         Ok(Server {
             shared,
@@ -145,6 +136,47 @@ impl<C: Controller> Server<C> {
         drop(done_tx);
         let _ = done_rx.recv().await;
         drop(socket_file);
+    }
+}
+
+/// Serves one already-connected stream until it closes: an in-memory pipe in tests, or a socket
+/// obtained elsewhere. `Transport::Tcp` requires `auth` with the token of `config.token_file`.
+pub async fn serve_stream<C, S>(
+    config: &ServerConfig,
+    controller: Arc<C>,
+    stream: S,
+    origin: Origin,
+) -> Result<(), ServerError>
+where
+    C: Controller,
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Send + Unpin,
+{
+    config.validate()?;
+    let token = match (origin.transport, &config.token_file) {
+        (Transport::Tcp, Some(path)) => Some(Token::from_file(path)?),
+        _ => None,
+    };
+    let shared = Arc::new(shared_state(config, controller, token));
+    // The sender lives until the connection ends, so no shutdown is ever signalled.
+    let (_shutdown_tx, shutdown_rx) = watch::channel(false);
+    serve(shared, stream, origin, shutdown_rx).await;
+    Ok(())
+}
+
+fn shared_state<C: Controller>(
+    config: &ServerConfig,
+    controller: Arc<C>,
+    token: Option<Token>,
+) -> Shared<C> {
+    Shared {
+        limits: ParseLimits {
+            tube_count: controller.tube_count(),
+            max_subscribe_hz: config.max_subscribe_hz,
+        },
+        controller,
+        max_line_bytes: config.max_line_bytes,
+        jog_timeout: Duration::from_millis(config.jog_timeout_ms),
+        token,
     }
 }
 

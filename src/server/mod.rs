@@ -91,7 +91,7 @@ pub use controller::{
     Transport,
 };
 pub use line::{LineEvent, LineReader};
-pub use listener::Server;
+pub use listener::{serve_stream, Server};
 pub use protocol::{
     parse_request, ErrorCode, ParseFailure, ParseLimits, Reply, ReplyError, Request, COMMAND_NAMES,
     DEFAULT_SUBSCRIBE_HZ,
