@@ -18,6 +18,8 @@ enum Command {
     Kin(cannula::cli::kin::KinArgs),
     /// Simulated CiA 402 motor drives on a CAN bus.
     Sim(cannula::cli::sim::SimArgs),
+    /// Operator client: talk to a running daemon (status, moves, jog, watch, raw).
+    Ctl(cannula::cli::ctl::CtlArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -39,5 +41,6 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Kin(args) => cannula::cli::kin::run(args),
         Command::Sim(args) => cannula::cli::sim::run(args),
+        Command::Ctl(args) => cannula::cli::ctl::run(args),
     }
 }

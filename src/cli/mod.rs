@@ -1,4 +1,5 @@
 //! Implementations of the `cannula` subcommands; `src/main.rs` only parses and dispatches.
 
+pub mod ctl;
 pub mod kin;
 pub mod sim;
