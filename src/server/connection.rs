@@ -239,15 +239,7 @@ impl<C: Controller, W: AsyncWrite + Unpin> Session<'_, C, W> {
     /// Tells the controller to stop this connection's jog and forgets the deadline.
     async fn stop_jog(&mut self, reason: JogStopReason) {
         self.jog_deadline = None;
-        tracing::info!(connection = self.origin.connection, ?reason, "stopping jog");
-        let result = self
-            .shared
-            .controller
-            .execute(self.origin, Command::StopJog { reason })
-            .await;
-        if let Err(error) = result {
-            tracing::warn!(connection = self.origin.connection, %error, "controller refused stop_jog");
-        }
+        send_stop_jog(&*self.shared.controller, self.origin, reason).await;
         self.jog_stop_notice = Some(reason);
     }
 
@@ -300,16 +292,24 @@ impl<C: Controller, W: AsyncWrite + Unpin> Session<'_, C, W> {
                     };
                 }
                 _ = sleep_until_opt(deadline), if deadline.is_some() => {
-                    self.jog_deadline = None;
+                    // Not self.stop_jog(): the pending write still borrows self.writer.
                     let reason = JogStopReason::DeadmanTimeout;
-                    tracing::info!(connection = self.origin.connection, ?reason, "stopping jog");
-                    if let Err(error) = self.shared.controller.execute(self.origin, Command::StopJog { reason }).await {
-                        tracing::warn!(connection = self.origin.connection, %error, "controller refused stop_jog");
-                    }
+                    self.jog_deadline = None;
+                    send_stop_jog(&*self.shared.controller, self.origin, reason).await;
                     self.jog_stop_notice = Some(reason);
                 }
             }
         }
+    }
+}
+
+async fn send_stop_jog<C: Controller>(controller: &C, origin: Origin, reason: JogStopReason) {
+    tracing::info!(connection = origin.connection, ?reason, "stopping jog");
+    if let Err(error) = controller
+        .execute(origin, Command::StopJog { reason })
+        .await
+    {
+        tracing::warn!(connection = origin.connection, %error, "controller refused stop_jog");
     }
 }
 

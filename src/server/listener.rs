@@ -111,6 +111,14 @@ impl<C: Controller> Server<C> {
             tokio::spawn(async move {
                 match accepted {
                     Accepted::Unix(s) => {
+                        // File permissions already decided who may connect; log who did.
+                        let peer = s.peer_cred().ok();
+                        tracing::info!(
+                            connection,
+                            uid = peer.map(|p| p.uid()),
+                            pid = peer.and_then(|p| p.pid()),
+                            "operator connected (unix)"
+                        );
                         let origin = Origin {
                             connection,
                             transport: Transport::Unix,
@@ -119,6 +127,7 @@ impl<C: Controller> Server<C> {
                     }
                     Accepted::Tcp(s) => {
                         let _ = s.set_nodelay(true);
+                        tracing::info!(connection, peer = ?s.peer_addr().ok(), "operator connected (tcp)");
                         let origin = Origin {
                             connection,
                             transport: Transport::Tcp,

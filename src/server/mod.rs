@@ -20,7 +20,7 @@
 //! `"id":null`. The connection stays usable after every error. Error codes: see [`ErrorCode`]
 //! (`bad_utf8`, `bad_json`, `line_too_long`, `missing_id`, `bad_id`, `missing_cmd`,
 //! `unknown_command`, `missing_field`, `bad_field`, `unknown_field`, `auth_required`,
-//! `auth_failed`, `refused`, `invalid_state`, `fault`, `busy`, `shutting_down`, `internal`).
+//! `auth_failed`, `refused`, `invalid_state`, `fault`, `busy`, `internal`).
 //!
 //! | `cmd` | fields | `result` |
 //! |---|---|---|

@@ -45,8 +45,6 @@ pub enum ErrorCode {
     Fault,
     /// Too many connections.
     Busy,
-    /// The daemon is shutting down.
-    ShuttingDown,
     /// A bug or an unexpected failure inside the daemon.
     Internal,
 }
