@@ -211,3 +211,53 @@ async fn shutdown_mid_jog_stops_it() {
     server.stop().await;
     assert_eq!(stop_jogs(&controller), vec![JogStopReason::Shutdown]);
 }
+
+#[tokio::test(start_paused = true)]
+async fn deadman_fires_even_while_writes_to_a_client_that_does_not_read_are_stalled() {
+    let controller = RecordingController::new(3);
+    // A small pipe: a few state events fill it and the server's writes block.
+    let (client, server_end) = tokio::io::duplex(2048);
+    let config = ServerConfig::with_socket("/nonexistent/unused.sock");
+    let ctl = controller.clone();
+    let served = tokio::spawn(async move {
+        let origin = Origin {
+            connection: 1,
+            transport: Transport::Unix,
+        };
+        serve_stream(&config, ctl, server_end, origin)
+            .await
+            .unwrap();
+    });
+    let mut c = Client::new(client);
+    result(&c.request(json!({"id": 1, "cmd": "enable"})).await);
+    result(
+        &c.request(json!({"id": 2, "cmd": "subscribe", "rate_hz": 100}))
+            .await,
+    );
+    result(
+        &c.request(json!({"id": 3, "cmd": "jog", "tip_velocity_mm_s": [1, 0, 0]}))
+            .await,
+    );
+    let armed = Instant::now();
+    // Stop reading. The deadman must still stop the jog on time.
+    assert!(
+        controller
+            .wait_for(Duration::from_secs(1), |c| matches!(
+                c,
+                Command::StopJog { .. }
+            ))
+            .await
+    );
+    let waited = armed.elapsed();
+    assert!(
+        waited < Duration::from_millis(210),
+        "deadman late by a stalled write: {waited:?}"
+    );
+    assert_eq!(stop_jogs(&controller), vec![JogStopReason::DeadmanTimeout]);
+    // A client that never reads is eventually dropped.
+    tokio::time::timeout(Duration::from_secs(30), served)
+        .await
+        .expect("stalled connection kept open")
+        .unwrap();
+    drop(c);
+}
