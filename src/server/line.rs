@@ -85,12 +85,15 @@ impl<R: AsyncRead + Unpin> LineReader<R> {
                 }
                 continue;
             }
-            // The limit applies to the content; a trailing '\r' before '\n' is not counted.
-            let content = match (newline, segment.last()) {
-                (Some(_), Some(b'\r')) => segment.len() - 1,
-                _ => segment.len(),
+            // The limit applies to the content: a '\r' right before the '\n' is not counted,
+            // and it may arrive in one read and the '\n' in the next.
+            let total = self.pending.len() + segment.len();
+            let ends_with_cr = segment.last().or(self.pending.last()) == Some(&b'\r');
+            let too_long = match newline {
+                Some(_) => total - usize::from(ends_with_cr) > self.limit,
+                None => total > self.limit + 1 || (total == self.limit + 1 && !ends_with_cr),
             };
-            if self.pending.len() + content > self.limit {
+            if too_long {
                 self.pending.clear();
                 self.discarding = newline.is_none();
                 return Some(LineEvent::TooLong { limit: self.limit });
@@ -173,5 +176,65 @@ mod tests {
         assert!(reader.pending.capacity() <= 1000 + CHUNK_BYTES);
         drop(tx);
         assert_eq!(reader.next_line().await.unwrap(), None);
+    }
+}
+
+#[cfg(test)]
+mod prop {
+    use super::*;
+    use proptest::prelude::*;
+    use tokio::io::AsyncWriteExt;
+
+    /// What the reader must produce, computed the obvious way on the whole input.
+    fn reference(input: &[u8], limit: usize) -> Vec<LineEvent> {
+        let mut out = Vec::new();
+        let mut parts: Vec<&[u8]> = input.split(|&b| b == b'\n').collect();
+        let ends_with_newline = input.last() == Some(&b'\n');
+        if ends_with_newline || input.is_empty() {
+            parts.pop(); // nothing after the last newline
+        }
+        for part in parts {
+            let content = part.strip_suffix(b"\r").unwrap_or(part);
+            if content.len() > limit {
+                out.push(LineEvent::TooLong { limit });
+            } else {
+                out.push(LineEvent::Line(content.to_vec()));
+            }
+        }
+        out
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(96))]
+
+        #[test]
+        fn any_chunking_gives_the_reference_lines(
+            input in proptest::collection::vec(prop_oneof![Just(b'\n'), Just(b'\r'), Just(b'a'), any::<u8>()], 0..1500),
+            limit in 1usize..200,
+            piece in 1usize..700,
+        ) {
+            // A final line without newline that is too long is dropped, not reported: exclude
+            // that corner from the reference by always ending with a newline.
+            let mut input = input;
+            input.push(b'\n');
+            let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+            let got = rt.block_on(async {
+                let (mut tx, rx) = tokio::io::duplex(512);
+                let data = input.clone();
+                let writer = tokio::spawn(async move {
+                    for p in data.chunks(piece) {
+                        tx.write_all(p).await.unwrap();
+                    }
+                });
+                let mut reader = LineReader::new(rx, limit);
+                let mut out = Vec::new();
+                while let Some(e) = reader.next_line().await.unwrap() {
+                    out.push(e);
+                }
+                writer.await.unwrap();
+                out
+            });
+            prop_assert_eq!(got, reference(&input, limit));
+        }
     }
 }

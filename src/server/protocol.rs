@@ -699,3 +699,69 @@ mod tests {
         );
     }
 }
+
+#[cfg(test)]
+mod prop {
+    use super::*;
+    use proptest::prelude::*;
+
+    const LIMITS: ParseLimits = ParseLimits {
+        tube_count: 3,
+        max_subscribe_hz: 100.0,
+    };
+
+    fn json_leaf() -> impl Strategy<Value = Value> {
+        prop_oneof![
+            Just(Value::Null),
+            any::<bool>().prop_map(Value::Bool),
+            any::<f64>()
+                .prop_filter("finite", |x| x.is_finite())
+                .prop_map(|x| serde_json::json!(x)),
+            "[a-z_]{0,12}".prop_map(Value::String),
+        ]
+    }
+
+    fn json_value() -> impl Strategy<Value = Value> {
+        json_leaf().prop_recursive(3, 24, 4, |inner| {
+            prop_oneof![
+                proptest::collection::vec(inner.clone(), 0..4).prop_map(Value::Array),
+                proptest::collection::btree_map("[a-z_]{1,12}", inner, 0..4)
+                    .prop_map(|m| Value::Object(m.into_iter().collect())),
+            ]
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+
+        #[test]
+        fn arbitrary_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..200)) {
+            let _ = parse_request(&bytes, LIMITS);
+        }
+
+        #[test]
+        fn every_known_command_with_arbitrary_fields_parses_or_names_an_error(
+            cmd in proptest::sample::select(COMMAND_NAMES),
+            fields in proptest::collection::btree_map(
+                proptest::sample::select(&["position_mm", "direction", "roll_rad", "speed_mm_s",
+                    "beta_mm", "alpha_rad", "duration_s", "tip_velocity_mm_s", "beta_mm_s",
+                    "alpha_rad_s", "rate_hz", "text", "token", "bogus"][..]),
+                json_value(), 0..4),
+        ) {
+            let mut obj = serde_json::Map::new();
+            obj.insert("id".into(), serde_json::json!(1));
+            obj.insert("cmd".into(), Value::String(cmd.to_string()));
+            for (k, v) in fields {
+                obj.insert(k.to_string(), v);
+            }
+            let line = Value::Object(obj).to_string();
+            match parse_request(line.as_bytes(), LIMITS) {
+                Ok((id, _)) => prop_assert_eq!(id, serde_json::json!(1)),
+                Err(f) => {
+                    prop_assert_eq!(f.id, serde_json::json!(1));
+                    prop_assert!(f.error.message.starts_with(cmd), "{:?} does not name {}", f.error.message, cmd);
+                }
+            }
+        }
+    }
+}
