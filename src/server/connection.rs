@@ -79,7 +79,9 @@ pub(crate) async fn serve<C, S>(
     }
     if let End::Shutdown = end {
         // Best effort: tell the client why the connection closes.
-        let _ = session.send_event(&json!({"event": "shutdown"})).await;
+        // Bounded, so a client that does not read cannot hold up the daemon's shutdown.
+        let notice = json!({"event": "shutdown"});
+        let _ = tokio::time::timeout(Duration::from_secs(1), session.send_event(&notice)).await;
     }
     let _ = session.writer.shutdown().await;
     tracing::debug!(connection = origin.connection, "connection closed");
