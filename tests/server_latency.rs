@@ -16,7 +16,10 @@ async fn status_and_jog_round_trip_latency() {
     result(&c.request(json!({"id": 0, "cmd": "enable"})).await);
     for (name, request) in [
         ("status", json!({"id": 1, "cmd": "status"})),
-        ("jog", json!({"id": 1, "cmd": "jog", "tip_velocity_mm_s": [1, 0, 0]})),
+        (
+            "jog",
+            json!({"id": 1, "cmd": "jog", "tip_velocity_mm_s": [1, 0, 0]}),
+        ),
     ] {
         let mut micros: Vec<f64> = Vec::with_capacity(5000);
         for _ in 0..5000 {

@@ -149,8 +149,17 @@ impl<C: Controller, W: AsyncWrite + Unpin> Session<'_, C, W> {
     }
 
     async fn handle_line(&mut self, line: &[u8]) -> std::io::Result<()> {
-        let request_text = String::from_utf8_lossy(line);
-        let reply = match parse_request(line, self.shared.limits) {
+        let parsed = parse_request(line, self.shared.limits);
+        // The recording must never hold the token.
+        let request_text = match &parsed {
+            Ok((id, Request::Auth { .. })) => {
+                json!({"id": id, "cmd": "auth", "token": "<redacted>"})
+                    .to_string()
+                    .into()
+            }
+            _ => String::from_utf8_lossy(line),
+        };
+        let reply = match parsed {
             Err(failure) => Reply::err(failure.id, failure.error),
             Ok((id, request)) if !self.authenticated && !matches!(request, Request::Auth { .. }) => Reply::err(
                 id,
