@@ -22,6 +22,8 @@ enum Command {
     Can(cannula::cli::can::CanArgs),
     /// Turn a recording left by a crash (NAME.mcap.partial) into a valid NAME.mcap.
     Recover(cannula::cli::recover::RecoverArgs),
+    /// Operator client: talk to a running daemon (status, moves, jog, watch, raw).
+    Ctl(cannula::cli::ctl::CtlArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -45,5 +47,6 @@ fn main() -> anyhow::Result<()> {
         Command::Sim(args) => cannula::cli::sim::run(args),
         Command::Can(args) => cannula::cli::can::run(args),
         Command::Recover(args) => cannula::cli::recover::run(args),
+        Command::Ctl(args) => cannula::cli::ctl::run(args),
     }
 }
