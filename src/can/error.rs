@@ -78,6 +78,9 @@ pub enum CanError {
         reason: &'static str,
     },
 
+    #[error("CAN interface {bus} is down (bring it up, e.g. `ip link set {bus} up type can bitrate 1000000 restart-ms 100`)")]
+    InterfaceDown { bus: Arc<str> },
+
     #[error("CAN bus {bus}: {op} failed: {source}")]
     Io {
         bus: Arc<str>,
@@ -95,6 +98,7 @@ impl CanError {
             | CanError::NoSuchInterface { .. }
             | CanError::Open { .. }
             | CanError::Multicast { .. }
+            | CanError::InterfaceDown { .. }
             | CanError::Io { .. } => ErrorKind::Io,
             CanError::BusFault { .. } => ErrorKind::BusFault,
             CanError::FramesLost { .. } => ErrorKind::FramesLost,

@@ -107,6 +107,11 @@ impl SocketCanBus {
     }
 
     fn io_error(&self, op: &'static str, source: io::Error) -> CanError {
+        if source.raw_os_error() == Some(libc::ENETDOWN) {
+            return CanError::InterfaceDown {
+                bus: self.label.clone(),
+            };
+        }
         CanError::Io {
             bus: self.label.clone(),
             op,

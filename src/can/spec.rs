@@ -112,6 +112,20 @@ impl FromStr for BusSpec {
     }
 }
 
+/// In configuration files a bus is its string (`bus = "vcan0"`).
+impl serde::Serialize for BusSpec {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for BusSpec {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<BusSpec, D::Error> {
+        let text = <std::borrow::Cow<'de, str>>::deserialize(deserializer)?;
+        text.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -184,6 +198,30 @@ mod tests {
             assert_eq!(parse(s).to_string(), s);
             assert_eq!(parse(&parse(s).to_string()), parse(s));
         }
+    }
+
+    #[test]
+    fn reads_and_writes_configuration() {
+        #[derive(serde::Deserialize, serde::Serialize, Debug, PartialEq)]
+        struct Config {
+            bus: BusSpec,
+        }
+        let c: Config = toml::from_str("bus = \"udp://239.74.163.2:43113\"").unwrap();
+        assert_eq!(
+            c.bus,
+            BusSpec::Udp {
+                group: DEFAULT_UDP_GROUP
+            }
+        );
+        assert_eq!(
+            toml::to_string(&c).unwrap().trim(),
+            "bus = \"udp://239.74.163.2:43113\""
+        );
+        let err = toml::from_str::<Config>("bus = \"udp://10.0.0.1\"").unwrap_err();
+        assert!(
+            err.to_string().contains("must be a multicast group"),
+            "{err}"
+        );
     }
 
     #[test]
