@@ -186,6 +186,14 @@ fn timeouts_and_missing_interfaces() {
         "{missing}"
     );
     assert!(missing.to_string().contains("vcan9 does not exist"));
+    // lo exists in every network namespace but is not CAN.
+    let not_can = SocketCanBus::open("lo")
+        .err()
+        .expect("lo is not a CAN interface");
+    assert!(
+        matches!(not_can, CanError::NotCanInterface { ref interface } if interface == "lo"),
+        "{not_can}"
+    );
 }
 
 #[test]

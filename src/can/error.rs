@@ -41,6 +41,9 @@ pub enum CanError {
     #[error("CAN interface {interface} does not exist (create it with `ip link add dev {interface} type vcan` for virtual CAN, or check the adapter)")]
     NoSuchInterface { interface: String },
 
+    #[error("network interface {interface} is not a CAN interface (CAN interfaces are named like can0, vcan0, slcan0; see `ip -details link show type can`)")]
+    NotCanInterface { interface: String },
+
     #[error("CAN interface {interface}: could not {action}: {source}")]
     Open {
         interface: String,
@@ -96,6 +99,7 @@ impl CanError {
             CanError::InvalidSpec { .. } => ErrorKind::Config,
             CanError::NoKernelCan { .. }
             | CanError::NoSuchInterface { .. }
+            | CanError::NotCanInterface { .. }
             | CanError::Open { .. }
             | CanError::Multicast { .. }
             | CanError::InterfaceDown { .. }

@@ -40,6 +40,11 @@ impl SocketCanBus {
     pub fn open(interface: &str) -> Result<SocketCanBus, CanError> {
         probe_af_can(interface)?;
         let socket = CanSocket::open(interface).map_err(|e| match e.raw_os_error() {
+            // The kernel says ENODEV both for a missing interface and for binding to a non-CAN
+            // one (lo, eth0): tell them apart.
+            Some(libc::ENODEV) if interface_exists(interface) => CanError::NotCanInterface {
+                interface: interface.to_owned(),
+            },
             Some(libc::ENODEV) => CanError::NoSuchInterface {
                 interface: interface.to_owned(),
             },
@@ -118,6 +123,14 @@ impl SocketCanBus {
             source,
         }
     }
+}
+
+fn interface_exists(interface: &str) -> bool {
+    let Ok(name) = std::ffi::CString::new(interface) else {
+        return false;
+    };
+    // SAFETY: `name` is a valid NUL-terminated string for the duration of the call.
+    unsafe { libc::if_nametoindex(name.as_ptr()) != 0 }
 }
 
 /// `socket(AF_CAN)` fails with EAFNOSUPPORT on kernels without CAN; say so instead of errno 97.
