@@ -174,3 +174,53 @@ fn separate_buses_do_not_share_frames_and_move_across_threads() {
     let (_a, got) = handle.join().unwrap();
     assert_eq!(got, None, "separate buses must not share frames");
 }
+
+/// What every endpoint received, with timestamps, for a scripted run on a mock-clocked bus.
+fn scripted_run() -> Vec<Vec<(u64, Frame)>> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::Arc;
+    let tick = Arc::new(AtomicU64::new(0));
+    let clock = tick.clone();
+    let master = InprocBus::with_clock(
+        "determinism",
+        Arc::new(move || {
+            cannula::can::Timestamp::from_nanos(clock.fetch_add(2_000_000, Ordering::SeqCst))
+        }),
+    );
+    let mut nodes: Vec<InprocBus> = (0..7).map(|_| master.endpoint()).collect();
+    for cycle in 0..50u32 {
+        for (k, node) in nodes.iter_mut().enumerate() {
+            node.send(&frame(0x180 + k as u16, cycle)).unwrap();
+        }
+        if cycle % 10 == 3 {
+            nodes[0].inject_fault(ErrorFrame::error_passive(130, 0));
+        }
+    }
+    nodes
+        .iter_mut()
+        .map(|n| {
+            let mut log = Vec::new();
+            loop {
+                match n.try_recv() {
+                    Ok(Some(r)) => log.push((r.timestamp.as_nanos(), r.frame)),
+                    Ok(None) => break,
+                    Err(CanError::BusFault { timestamp, .. }) => {
+                        log.push((timestamp.as_nanos(), Frame::new(0, &[]).unwrap()))
+                    }
+                    Err(e) => panic!("{e}"),
+                }
+            }
+            log
+        })
+        .collect()
+}
+
+#[test]
+fn the_same_run_on_a_mock_clock_delivers_the_same_frames_at_the_same_times() {
+    let first = scripted_run();
+    assert_eq!(first.len(), 7);
+    assert!(first
+        .iter()
+        .all(|log| log.len() == 50 * 6 + 5 || log.len() == 50 * 6));
+    assert_eq!(first, scripted_run());
+}

@@ -7,6 +7,10 @@
 //! and frames the kernel dropped because the socket queue overflowed are reported
 //! (`SO_RXQ_OVFL`) as [`CanError::FramesLost`]. The kernel reports drops with the next frame
 //! it queues after them, so the error comes just before that frame.
+//!
+//! Sending never blocks: a full transmit queue is [`CanError::TxBusy`]. Linux gives CAN
+//! interfaces a queue of 10 frames by default, less than one 500 Hz cycle of six drives plus
+//! SDO traffic, so the bench should raise it (`ip link set can0 txqueuelen 100`).
 
 use std::io;
 use std::os::fd::AsRawFd;
