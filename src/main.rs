@@ -20,6 +20,8 @@ enum Command {
     Sim(cannula::cli::sim::SimArgs),
     /// CAN bus tools: dump and send frames on any bus (candump/cansend notation).
     Can(cannula::cli::can::CanArgs),
+    /// CANopen master runs: bring up the drives on a bus and move them (JSON lines).
+    Drives(cannula::cli::drives::DrivesArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -42,5 +44,6 @@ fn main() -> anyhow::Result<()> {
         Command::Kin(args) => cannula::cli::kin::run(args),
         Command::Sim(args) => cannula::cli::sim::run(args),
         Command::Can(args) => cannula::cli::can::run(args),
+        Command::Drives(args) => cannula::cli::drives::run(args),
     }
 }
