@@ -464,3 +464,45 @@ fn configuration_over_the_ceiling_is_refused_with_the_load() {
         })
     ));
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(256))]
+
+    /// Any byte-aligned mapping that fits packs and unpacks every value unchanged (truncated to
+    /// its width), and the frame is exactly as long as the mapping says.
+    #[test]
+    fn pdo_mapping_round_trips(
+        widths in proptest::collection::vec(proptest::sample::select(vec![8u8, 16, 24, 32]), 1..=4),
+        values in proptest::collection::vec(proptest::prelude::any::<u64>(), 4),
+    ) {
+        proptest::prop_assume!(widths.iter().map(|&b| b as u32).sum::<u32>() <= 64);
+        let entries: Vec<MappingEntry> = widths
+            .iter()
+            .enumerate()
+            .map(|(i, &bits)| MappingEntry::new(0x6000 + i as u16, 0, bits))
+            .collect();
+        let mapping = PdoMapping::new(&entries).unwrap();
+        let values = &values[..entries.len()];
+        let frame = mapping.encode(0x281, values).unwrap();
+        proptest::prop_assert_eq!(frame.len(), widths.iter().map(|&b| b as usize / 8).sum::<usize>());
+        let mut out = [0u64; 8];
+        proptest::prop_assert_eq!(mapping.decode(&frame, &mut out).unwrap(), entries.len());
+        for ((v, o), &bits) in values.iter().zip(&out).zip(&widths) {
+            let mask = if bits == 64 { u64::MAX } else { (1u64 << bits) - 1 };
+            proptest::prop_assert_eq!(*o, v & mask);
+        }
+    }
+
+    /// Heartbeat, EMCY and NMT decoders return errors, never panic, on arbitrary frames.
+    #[test]
+    fn decoders_never_panic(id in 0u16..0x800, data in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..=8)) {
+        let frame = Frame::new(id, &data).unwrap();
+        let _ = NmtRequest::decode(&frame);
+        let _ = decode_heartbeat(&frame);
+        let _ = Emcy::decode(&frame);
+        let _ = decode_sync(&frame);
+        let _ = CspFeedback::decode(&frame);
+        let mut c = HeartbeatConsumer::new();
+        let _ = c.handle(&frame, Instant::now());
+    }
+}

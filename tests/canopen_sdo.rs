@@ -413,3 +413,38 @@ proptest::proptest! {
         proptest::prop_assert!(!server.is_busy() && !client.is_busy());
     }
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(256))]
+
+    /// Garbage on the SDO COB-IDs never panics either side and never leaves the client stuck:
+    /// it either ignores the frame, continues, or fails with an error.
+    #[test]
+    fn arbitrary_frames_never_panic(
+        frames in proptest::collection::vec(
+            (proptest::prelude::any::<bool>(), proptest::collection::vec(proptest::prelude::any::<u8>(), 0..=8)),
+            1..20,
+        ),
+        upload in proptest::prelude::any::<bool>(),
+    ) {
+        let now = Instant::now();
+        let mut client = SdoClient::new(node(3), Duration::from_millis(10));
+        let mut server = SdoServer::new(node(3));
+        let mut od = od();
+        if upload {
+            client.upload(0x1008, 0, now).unwrap();
+        } else {
+            client.download(0x2000, 0, &[1, 2, 3, 4, 5, 6, 7, 8, 9], now).unwrap();
+        }
+        for (to_server, data) in frames {
+            if to_server {
+                let _ = server.handle(&f(0x603, &data), &mut od);
+            } else {
+                let _ = client.handle(&f(0x583, &data), now);
+            }
+        }
+        // Whatever happened, the timeout frees the client.
+        let _ = client.poll(now + Duration::from_millis(10));
+        proptest::prop_assert!(!client.is_busy());
+    }
+}

@@ -152,7 +152,8 @@ pub struct SdoClient {
     direction: Direction,
     index: u16,
     sub: u8,
-    deadline: Instant,
+    /// When the outstanding request times out (`None` while idle).
+    deadline: Option<Instant>,
     /// Download: the value being written. Upload: the value received so far.
     buffer: [u8; SDO_MAX_DATA],
     /// Length of the value in `buffer` (download total or completed upload).
@@ -169,7 +170,7 @@ impl SdoClient {
             direction: Direction::Upload,
             index: 0,
             sub: 0,
-            deadline: Instant::now(),
+            deadline: None,
             buffer: [0; SDO_MAX_DATA],
             len: 0,
         }
@@ -222,7 +223,7 @@ impl SdoClient {
         self.direction = direction;
         self.index = index;
         self.sub = sub;
-        self.deadline = now + self.timeout;
+        self.deadline = Some(now + self.timeout);
     }
 
     /// Start reading `index:sub`; returns the initiate upload request to send.
@@ -293,8 +294,9 @@ impl SdoClient {
     /// Check the response timeout: after the deadline the transfer fails with
     /// [`SdoError::Timeout`] and an abort frame (0x05040000) to send.
     pub fn poll(&mut self, now: Instant) -> Option<SdoOutcome> {
-        if !self.is_busy() || now < self.deadline {
-            return None;
+        match self.deadline {
+            Some(deadline) if self.is_busy() && now >= deadline => {}
+            _ => return None,
         }
         let error = SdoError::Timeout {
             node: self.node,
@@ -329,7 +331,7 @@ impl SdoClient {
             self.len = 0;
             return Some(SdoOutcome::Failed { error, abort: None });
         }
-        self.deadline = now + self.timeout;
+        self.deadline = Some(now + self.timeout);
         match self.stage {
             Stage::Idle => None,
             Stage::InitiateDownload { segmented } => {
