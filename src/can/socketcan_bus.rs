@@ -3,7 +3,10 @@
 //! The socket is non-blocking; `recv_timeout` waits with `poll(2)`. All controller error classes
 //! are enabled and come back as [`CanError::BusFault`] (bus-off, error-passive, no ack, ...).
 //! A kernel acceptance filter passes only 11-bit frames (CANopen), so 29-bit traffic sharing the
-//! bus never reaches the control loop. Receive timestamps are the kernel's (`SO_TIMESTAMPNS`).
+//! bus never reaches the control loop. Receive timestamps are the kernel's (`SO_TIMESTAMPNS`),
+//! and frames the kernel dropped because the socket queue overflowed are reported
+//! (`SO_RXQ_OVFL`) as [`CanError::FramesLost`]. The kernel reports drops with the next frame
+//! it queues after them, so the error comes just before that frame.
 
 use std::io;
 use std::os::fd::AsRawFd;
@@ -12,8 +15,9 @@ use std::time::{Duration, Instant};
 
 use socketcan::frame::can_frame_default;
 use socketcan::{CanFilter, CanFrame, CanSocket, Socket, SocketOptions};
+use std::mem::size_of;
 
-use super::{Bus, CanError, ErrorFrame, Frame, Received, Timestamp};
+use super::{sys, Bus, CanError, ErrorFrame, Frame, Received, Timestamp};
 
 const CAN_EFF_FLAG: u32 = 0x8000_0000;
 const CAN_RTR_FLAG: u32 = 0x4000_0000;
@@ -24,7 +28,10 @@ const CAN_SFF_MASK: u32 = 0x7FF;
 pub struct SocketCanBus {
     socket: CanSocket,
     label: Arc<str>,
-    kernel_timestamps: bool,
+    /// The kernel's running count of frames dropped on this socket (`SO_RXQ_OVFL`).
+    dropped: u32,
+    /// A frame read together with news of a drop: returned after the [`CanError::FramesLost`].
+    pending: Option<(libc::can_frame, Timestamp)>,
 }
 
 impl SocketCanBus {
@@ -62,13 +69,41 @@ impl SocketCanBus {
             "set the 11-bit acceptance filter",
             socket.set_filters(&[CanFilter::new(0, CAN_EFF_FLAG)]),
         )?;
-        // Kernel receive timestamps are better for recording; fall back to reading the clock.
-        let kernel_timestamps = socket.set_recv_timestamp(true).is_ok();
+        // Kernel receive timestamps are better for recording than reading the clock later, and
+        // frames the kernel dropped because we read too slowly are reported, not lost silently.
+        setup(
+            "enable receive timestamps and drop counting",
+            sys::enable_timestamps_and_drop_count(socket.as_raw_fd()),
+        )?;
         Ok(SocketCanBus {
             socket,
             label: interface.into(),
-            kernel_timestamps,
+            dropped: 0,
+            pending: None,
         })
+    }
+
+    /// One raw frame with its kernel timestamp and the socket's drop counter, without
+    /// allocating; `Ok(None)` when nothing is waiting.
+    fn read_raw(&self) -> io::Result<Option<(libc::can_frame, Timestamp, Option<u32>)>> {
+        let mut frame = can_frame_default();
+        // SAFETY: can_frame is plain old data; the byte view lives only for this call.
+        let bytes = unsafe {
+            std::slice::from_raw_parts_mut(
+                (&mut frame as *mut libc::can_frame).cast::<u8>(),
+                size_of::<libc::can_frame>(),
+            )
+        };
+        let Some(info) = sys::recv_msg(self.socket.as_raw_fd(), bytes)? else {
+            return Ok(None);
+        };
+        if info.len != size_of::<libc::can_frame>() {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                "short or oversized CAN frame from the kernel",
+            ));
+        }
+        Ok(Some((frame, info.timestamp, info.dropped)))
     }
 
     fn io_error(&self, op: &'static str, source: io::Error) -> CanError {
@@ -150,21 +185,24 @@ impl Bus for SocketCanBus {
 
     fn try_recv(&mut self) -> Result<Option<Received>, CanError> {
         loop {
-            let read = if self.kernel_timestamps {
-                self.socket
-                    .read_frame_with_timestamps()
-                    .map(|(f, ts)| (f, ts.socket.map(Timestamp::from_system_time)))
-            } else {
-                self.socket.read_frame().map(|f| (f, None))
+            let (raw, timestamp) = match self.pending.take() {
+                Some(p) => p,
+                None => match self.read_raw() {
+                    Ok(None) => return Ok(None),
+                    Ok(Some((raw, timestamp, dropped))) => {
+                        let lost = sys::newly_dropped(&mut self.dropped, dropped);
+                        if lost > 0 {
+                            self.pending = Some((raw, timestamp));
+                            return Err(CanError::FramesLost {
+                                bus: self.label.clone(),
+                                lost,
+                            });
+                        }
+                        (raw, timestamp)
+                    }
+                    Err(e) => return Err(self.io_error("receive", e)),
+                },
             };
-            let (raw, timestamp) = match read {
-                Ok(r) => r,
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => return Ok(None),
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                Err(e) => return Err(self.io_error("receive", e)),
-            };
-            let timestamp = timestamp.unwrap_or_else(Timestamp::now);
-            let raw: &libc::can_frame = raw.as_ref();
             match decode(raw.can_id, raw.can_dlc, raw.data) {
                 Decoded::Data(frame) => return Ok(Some(Received { frame, timestamp })),
                 Decoded::Fault(fault) => {
@@ -189,7 +227,7 @@ impl Bus for SocketCanBus {
             if left.is_zero() {
                 return Ok(None);
             }
-            super::poll::wait_readable(self.socket.as_raw_fd(), left)
+            sys::wait_readable(self.socket.as_raw_fd(), left)
                 .map_err(|e| self.io_error("poll", e))?;
         }
     }
