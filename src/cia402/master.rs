@@ -197,6 +197,175 @@ impl ModeWatch {
     }
 }
 
+/// What the caller should do after a step of [`HomingProcedure`] or [`ProfileMove`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MoveStep {
+    /// Send this controlword and wait for the next statusword.
+    Send(Controlword),
+    /// Finished; keep the drive enabled with this controlword.
+    Done(Controlword),
+}
+
+/// Checks shared by the mode procedures: enabled, not timed out.
+fn supervise(
+    node: u8,
+    operation: &'static str,
+    statusword: u16,
+    started: Instant,
+    timeout: Duration,
+    now: Instant,
+) -> Result<(), Cia402Error> {
+    let state = Statusword(statusword)
+        .state()
+        .ok_or(Cia402Error::UnknownState { node, statusword })?;
+    if state != State::OperationEnabled {
+        return Err(Cia402Error::MoveInterrupted {
+            node,
+            operation,
+            state,
+            statusword,
+        });
+    }
+    let waited = now.saturating_duration_since(started);
+    if waited > timeout {
+        return Err(Cia402Error::MoveTimeout {
+            node,
+            operation,
+            statusword,
+            state,
+            waited,
+        });
+    }
+    Ok(())
+}
+
+/// Homing (mode 6) on an enabled drive whose 0x6061 shows 6: a rising edge of controlword bit 4
+/// starts it; bits 12 (attained) and 10 (target reached) end it; bit 13 is a homing error.
+#[derive(Debug, Clone, Copy)]
+pub struct HomingProcedure {
+    node: u8,
+    timeout: Duration,
+    started: Instant,
+    edge_sent: bool,
+}
+
+impl HomingProcedure {
+    const OPERATION: &'static str = "homing";
+
+    pub fn new(node: u8, now: Instant, timeout: Duration) -> HomingProcedure {
+        HomingProcedure {
+            node,
+            timeout,
+            started: now,
+            edge_sent: false,
+        }
+    }
+
+    pub fn step(&mut self, statusword: u16, now: Instant) -> Result<MoveStep, Cia402Error> {
+        supervise(
+            self.node,
+            Self::OPERATION,
+            statusword,
+            self.started,
+            self.timeout,
+            now,
+        )?;
+        let enable = Controlword(0x0F);
+        if !self.edge_sent {
+            // Bit 4 low first, so the start is a rising edge whatever was sent before.
+            self.edge_sent = true;
+            return Ok(MoveStep::Send(enable));
+        }
+        let sw = Statusword(statusword);
+        if sw.homing_error() {
+            return Err(Cia402Error::HomingError {
+                node: self.node,
+                statusword,
+            });
+        }
+        if sw.homing_attained() && sw.target_reached() {
+            return Ok(MoveStep::Done(enable));
+        }
+        Ok(MoveStep::Send(enable.with(Controlword::OMS4)))
+    }
+}
+
+/// A profile-position move (mode 1) to a target already written to 0x607A: new set-point
+/// (bit 4) until the drive acknowledges (bit 12), bit 4 cleared, then wait for target reached
+/// (bit 10). A following error (bit 13) or leaving operation enabled fails the move.
+#[derive(Debug, Clone, Copy)]
+pub struct ProfileMove {
+    node: u8,
+    timeout: Duration,
+    started: Instant,
+    phase: ProfilePhase,
+    relative: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ProfilePhase {
+    Start,
+    SetPoint,
+    Moving,
+}
+
+impl ProfileMove {
+    const OPERATION: &'static str = "profile position move";
+
+    /// An absolute move (`relative` false) or a move relative to the last target.
+    pub fn new(node: u8, relative: bool, now: Instant, timeout: Duration) -> ProfileMove {
+        ProfileMove {
+            node,
+            timeout,
+            started: now,
+            phase: ProfilePhase::Start,
+            relative,
+        }
+    }
+
+    pub fn step(&mut self, statusword: u16, now: Instant) -> Result<MoveStep, Cia402Error> {
+        supervise(
+            self.node,
+            Self::OPERATION,
+            statusword,
+            self.started,
+            self.timeout,
+            now,
+        )?;
+        let sw = Statusword(statusword);
+        if sw.following_error() {
+            return Err(Cia402Error::MoveInterrupted {
+                node: self.node,
+                operation: "profile position move (following error)",
+                state: State::OperationEnabled,
+                statusword,
+            });
+        }
+        let enable = Controlword(0x0F);
+        let set_point = if self.relative {
+            enable.with(Controlword::OMS4 | Controlword::OMS6)
+        } else {
+            enable.with(Controlword::OMS4)
+        };
+        Ok(match self.phase {
+            ProfilePhase::Start => {
+                self.phase = ProfilePhase::SetPoint;
+                MoveStep::Send(enable)
+            }
+            ProfilePhase::SetPoint if sw.bit(Statusword::OMS12) => {
+                self.phase = ProfilePhase::Moving;
+                MoveStep::Send(enable)
+            }
+            ProfilePhase::SetPoint => MoveStep::Send(set_point),
+            // Wait for the acknowledge to drop with bit 4, then for target reached.
+            ProfilePhase::Moving if !sw.bit(Statusword::OMS12) && sw.target_reached() => {
+                MoveStep::Done(enable)
+            }
+            ProfilePhase::Moving => MoveStep::Send(enable),
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

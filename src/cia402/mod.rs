@@ -17,7 +17,7 @@ pub mod state;
 
 pub use axis::{AxisConfig, AxisError, AxisKind, Direction};
 pub use device::DeviceStateMachine;
-pub use master::{DriveStep, StateDriver};
+pub use master::{DriveStep, HomingProcedure, MoveStep, ProfileMove, StateDriver};
 pub use mode::{HomingMethod, ModeOfOperation};
 pub use state::{Command, Controlword, State, Statusword};
 
@@ -73,5 +73,30 @@ pub enum Cia402Error {
         requested: i8,
         displayed: i8,
         waited: Duration,
+    },
+    /// A homing or profile-position move did not finish in time.
+    #[error(
+        "node {node}: {operation} did not finish within {waited:?} \
+         (statusword 0x{statusword:04X}, {state})"
+    )]
+    MoveTimeout {
+        node: u8,
+        operation: &'static str,
+        statusword: u16,
+        state: State,
+        waited: Duration,
+    },
+    /// The drive reported a homing error (statusword bit 13 in homing mode).
+    #[error("node {node}: homing error reported by the drive (statusword 0x{statusword:04X})")]
+    HomingError { node: u8, statusword: u16 },
+    /// The drive left operation enabled (fault, quick stop, disable) during a move.
+    #[error(
+        "node {node}: {operation} interrupted, drive is in {state} (statusword 0x{statusword:04X})"
+    )]
+    MoveInterrupted {
+        node: u8,
+        operation: &'static str,
+        state: State,
+        statusword: u16,
     },
 }
