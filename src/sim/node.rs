@@ -5,6 +5,27 @@
 //! `canopen` one, over this drive's object dictionary), PDOs as the master maps them, EMCY, the
 //! CiA 402 state machine and the modes CSP, homing and profile position over a motion model.
 //! Faults can be injected (drive fault, heartbeat stop, mute, frame loss, response delay).
+//!
+//! Behaviour worth knowing (and where it is simpler than a real drive):
+//! - CSP: the target in 0x607A is latched on SYNC and the reference moves linearly to it over
+//!   the interpolation period (0x60C2); the set-point generator follows within the axis velocity
+//!   and acceleration limits and the measured position lags it (first order, `lag`). The
+//!   following error (0x60F4) is reference minus measured; beyond 0x6065 for 0x6066 ms it faults
+//!   (EMCY 0x8611). A latched target outside 0x607D faults (EMCY 0xFF01).
+//! - Profile position: always "change set immediately"; targets are clamped to 0x607D (bit 11
+//!   set); 0x6081/0x6083 bound the move; halt (bit 8) decelerates to rest.
+//! - Homing: 35/37 take the current position as home (0x607C); switch methods (1-30) travel at
+//!   0x6099:1 straight to one simulated switch (`home_switch_counts`), whatever the method's
+//!   search direction; other methods report a homing error (bit 13).
+//! - Quick stop decelerates at the axis limit, then switch on disabled (option code 2); the fault
+//!   reaction decelerates the same way before the fault state.
+//! - A lost heartbeat of a node listed in 0x1016 faults an enabled drive (EMCY 0x8130); leaving
+//!   NMT operational while enabled faults it too (EMCY 0x8100).
+//! - TPDOs: transmission types 1-240 every n-th SYNC, 0 on SYNC when changed, 254/255 on change
+//!   (at most every ms, or the inhibit time) and on the event timer. RPDOs of types 0-240 apply
+//!   at the next SYNC, 254/255 at once. A short RPDO is dropped with EMCY 0x8210.
+//! - The response delay applies to SDO responses and TPDOs; frame loss to every frame in and
+//!   out. Remote frames are ignored.
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
