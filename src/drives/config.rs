@@ -46,6 +46,18 @@ pub struct NetworkConfig {
 }
 
 impl NetworkConfig {
+    /// Defaults (see [`NetworkConfig::new`]) for the drives of `axes`, in their order.
+    pub fn from_axes(
+        axes: &[crate::cia402::AxisConfig],
+        cycle: Duration,
+    ) -> Result<NetworkConfig, crate::canopen::FrameError> {
+        let nodes = axes
+            .iter()
+            .map(|a| NodeId::new(a.node_id))
+            .collect::<Result<_, _>>()?;
+        Ok(NetworkConfig::new(nodes, cycle))
+    }
+
     /// Defaults for `nodes` at `cycle`: drive heartbeat 100 ms watched with 300 ms, master
     /// heartbeat from node 127 every 100 ms watched by the drives with 500 ms, 2 s boot, 100 ms
     /// SDO (2 retries), 500 ms per transition, 3 s to enable everything, 1 Mbit/s, 80 % ceiling.

@@ -295,6 +295,19 @@ impl DriveNetwork {
         self.bus.send(frame).map_err(bus_error(action))
     }
 
+    /// Send a cyclic frame: a full transmit queue or a bus fault loses this frame (reported as
+    /// an event; the next cycle sends fresh data anyway), only transport failure is an error.
+    fn send_cyclic(&mut self, frame: &Frame, action: &'static str) -> Result<(), DrivesError> {
+        match self.bus.send(frame) {
+            Ok(()) => Ok(()),
+            Err(e) if e.is_recoverable() => {
+                self.push_event(DriveEvent::Bus { kind: e.kind() });
+                Ok(())
+            }
+            Err(e) => Err(bus_error(action)(e)),
+        }
+    }
+
     // ---------------------------------------------------------------- receive side
 
     /// Route one received frame into per-drive state.
@@ -491,10 +504,10 @@ impl DriveNetwork {
         for slot in 0..self.drives.len() {
             let command = self.next_command(slot, now);
             let node = self.drives[slot].node;
-            self.send(&command.encode(node), "send an RPDO")?;
+            self.send_cyclic(&command.encode(node), "send an RPDO")?;
         }
         let sync = self.sync.next_frame();
-        self.send(&sync, "send SYNC")
+        self.send_cyclic(&sync, "send SYNC")
     }
 
     /// The RPDO contents for one drive this cycle.
