@@ -7,7 +7,6 @@ use std::time::{Duration, Instant};
 
 use cannula::can::inproc::InprocBus;
 use cannula::canopen::emcy::code;
-use cannula::canopen::NodeId;
 use cannula::cia402::{AxisConfig, State};
 use cannula::drives::{DriveEvent, DriveNetwork, DrivesError, NetworkConfig, Phase};
 use cannula::sim::config::default_axes;
@@ -66,12 +65,7 @@ fn rig_nodes(
         .unwrap()
         .spawn()
         .unwrap();
-    let mut config = NetworkConfig::new(
-        axes.iter()
-            .map(|a| NodeId::new(a.node_id).unwrap())
-            .collect(),
-        CYCLE,
-    );
+    let mut config = NetworkConfig::from_axes(&axes, CYCLE).unwrap();
     tweak(&mut config);
     let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
     net.bring_up().unwrap();
