@@ -77,5 +77,36 @@ fn benches(c: &mut Criterion) {
     });
 }
 
-criterion_group!(canopen, benches);
+/// The master's whole per-cycle work for six simulated drives on the in-process bus: drain the
+/// TPDOs/heartbeats, check timers, send six RPDOs and SYNC. (The simulator runs on its own
+/// thread; iterations come faster than a real 2 ms cycle, so this is the master's cost only.)
+fn exchange(c: &mut Criterion) {
+    use cannula::can::inproc::InprocBus;
+    use cannula::drives::{DriveNetwork, NetworkConfig};
+    use cannula::sim::{config::default_axes, NodeConfig, SimRunner};
+
+    let bus = InprocBus::new("bench-exchange");
+    let axes = default_axes();
+    let sim = SimRunner::new(
+        Box::new(bus.endpoint()),
+        axes.iter().cloned().map(NodeConfig::new).collect(),
+    )
+    .unwrap()
+    .spawn()
+    .unwrap();
+    let config = NetworkConfig::from_axes(&axes, Duration::from_millis(2)).unwrap();
+    let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
+    net.bring_up().unwrap();
+    let mut targets = [0i32; 6];
+    c.bench_function("drive_network_exchange_6_drives", |b| {
+        b.iter(|| {
+            targets[0] = targets[0].wrapping_add(1) % 1000;
+            net.set_targets(&targets);
+            net.exchange(Instant::now()).unwrap();
+        })
+    });
+    drop(sim);
+}
+
+criterion_group!(canopen, benches, exchange);
 criterion_main!(canopen);
