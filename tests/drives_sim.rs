@@ -424,3 +424,24 @@ fn a_target_jump_raises_the_following_error_bit_then_a_following_error_fault() {
         "following error"
     );
 }
+
+#[test]
+fn shutdown_disables_every_drive_and_stops_the_pdos() {
+    let mut rig = rig("drives-sim-shutdown", |_| {});
+    cycles(&mut rig.net, 20, |_, _| {});
+    assert_eq!(rig.net.shutdown().unwrap(), Vec::<u8>::new());
+    assert_eq!(rig.net.phase(), Phase::PreOperational);
+    std::thread::sleep(Duration::from_millis(20));
+    for s in rig.sim.status() {
+        assert_eq!(s.state, State::SwitchOnDisabled, "{s:?}");
+        assert_eq!(
+            s.nmt,
+            cannula::canopen::nmt::NmtState::PreOperational,
+            "{s:?}"
+        );
+    }
+    assert!(
+        rig.net.exchange(Instant::now()).is_err(),
+        "no cycle after shutdown"
+    );
+}

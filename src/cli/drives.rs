@@ -131,8 +131,10 @@ pub fn run(args: DrivesArgs) -> anyhow::Result<()> {
         });
         println!("{line}");
     }
-    net.disable_all();
-    net.exchange(Instant::now())?;
+    let still_enabled = net.shutdown().context("shutdown")?;
+    if !still_enabled.is_empty() {
+        anyhow::bail!("drives {still_enabled:?} did not disable in time at shutdown");
+    }
     let faults: Vec<_> = events
         .iter()
         .filter(|e| {

@@ -931,6 +931,46 @@ impl DriveNetwork {
             }
         }
     }
+
+    /// Orderly stop: disable voltage on every drive (through the cyclic exchange, for at most
+    /// `config.transition_timeout`), then NMT enter pre-operational so PDOs stop. Blocking.
+    /// Returns the nodes that were still enabled when the time ran out (empty when all stopped).
+    pub fn shutdown(&mut self) -> Result<Vec<u8>, DrivesError> {
+        let mut still_enabled = Vec::new();
+        if matches!(self.phase, Phase::Operational | Phase::Running) {
+            self.disable_all();
+            let started = Instant::now();
+            loop {
+                self.exchange(Instant::now())?;
+                let enabled = |d: &Drive| {
+                    matches!(
+                        d.state(),
+                        Some(State::OperationEnabled | State::QuickStopActive)
+                    )
+                };
+                if !self.drives.iter().any(enabled) {
+                    break;
+                }
+                if started.elapsed() > self.config.transition_timeout {
+                    still_enabled = self
+                        .drives
+                        .iter()
+                        .filter(|d| enabled(d))
+                        .map(|d| d.node.get())
+                        .collect();
+                    break;
+                }
+                std::thread::sleep(self.config.cycle);
+            }
+        }
+        for i in 0..self.drives.len() {
+            let node = self.drives[i].node;
+            let preop = NmtRequest::to_node(NmtCommand::EnterPreOperational, node).encode();
+            self.send(&preop, "send NMT enter pre-operational")?;
+        }
+        self.phase = Phase::PreOperational;
+        Ok(still_enabled)
+    }
 }
 
 /// Fault resets (rising edges of bit 7) tried per enable before giving up.
