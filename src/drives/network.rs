@@ -756,11 +756,10 @@ impl DriveNetwork {
             }
             self.pump(deadline)?;
         }
-        let timeout = self.config.heartbeat_timeout;
         let now = Instant::now();
         for d in &self.drives {
-            // Count from now: a drive that boots but never sends a heartbeat is still caught.
-            self.heartbeat.watch_from(d.node, timeout, now);
+            // Monitoring starts once the drive has its producer time (see `configure`).
+            self.heartbeat.unwatch(d.node);
         }
         if let Some(producer) = &mut self.master_heartbeat {
             producer.restart(now);
@@ -839,6 +838,10 @@ impl DriveNetwork {
                     }
                 }
             }
+            // 0x1017 is written: from now on a heartbeat is due every producer period. Count
+            // from now, so a drive that never sends one is still caught.
+            self.heartbeat
+                .watch_from(node, self.config.heartbeat_timeout, Instant::now());
             let statusword = self.sdo_read_u32(node.get(), 0x6041, 0)? as u16;
             let actual = self.sdo_read_u32(node.get(), 0x6064, 0)? as i32;
             let d = &mut self.drives[slot];
