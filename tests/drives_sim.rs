@@ -109,6 +109,7 @@ fn six_drives_come_up_from_power_on_to_operation_enabled_in_csp() {
         let st = rig.net.status(i).unwrap();
         assert_eq!(st.state, Some(State::OperationEnabled), "{st:?}");
         assert!(!st.heartbeat_lost);
+        assert!(st.feedback_age(Instant::now()).unwrap() < Duration::from_secs(1));
     }
     // The simulator agrees, and the drives report CSP in 0x6061 and the cycle in 0x60C2.
     std::thread::sleep(Duration::from_millis(10));

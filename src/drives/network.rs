@@ -73,6 +73,15 @@ pub struct DriveStatus {
     pub enable_requested: bool,
 }
 
+impl DriveStatus {
+    /// How old the last TPDO1 is at `now` (`None` before the first one): a drive whose feedback
+    /// is more than a cycle or two old is not answering its SYNCs.
+    pub fn feedback_age(&self, now: Instant) -> Option<Duration> {
+        self.last_feedback
+            .map(|at| now.saturating_duration_since(at))
+    }
+}
+
 struct Drive {
     node: NodeId,
     sdo: SdoClient,
