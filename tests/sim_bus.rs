@@ -30,11 +30,7 @@ struct Master {
 
 impl Master {
     fn start(name: &str, configs: Vec<NodeConfig>) -> Master {
-        let bus = InprocBus::new(name);
-        let sim = SimRunner::new(Box::new(bus.endpoint()), configs)
-            .unwrap()
-            .spawn()
-            .unwrap();
+        let (bus, sim) = SimRunner::spawn_inproc(name, configs).unwrap();
         Master { bus, sim }
     }
 

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use super::config::NodeConfig;
 use super::node::SimNode;
 use super::SimError;
+use crate::can::inproc::InprocBus;
 use crate::can::{Bus, CanError};
 use crate::canopen::nmt::NmtState;
 use crate::cia402::State;
@@ -22,7 +23,7 @@ use crate::cia402::State;
 const TICK: Duration = Duration::from_millis(1);
 
 /// A fault to inject into a running simulator.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Injection {
     /// The drive faults now with this EMCY code.
     DriveFault { node: u8, code: u16 },
@@ -32,6 +33,8 @@ pub enum Injection {
     Mute { node: u8 },
     /// Set the response delay (SDO responses and TPDOs).
     ResponseDelay { node: u8, delay: Duration },
+    /// Set the probability that a frame in or out of this node is lost.
+    DropRate { node: u8, rate: f64 },
 }
 
 /// What a node looks like from outside, refreshed by the runner.
@@ -65,6 +68,17 @@ impl SimRunner {
             nodes.push(node);
         }
         Ok(SimRunner { nodes, bus })
+    }
+
+    /// The simulator on a new private in-process bus; returns the master's endpoint on it and
+    /// the running simulator.
+    pub fn spawn_inproc(
+        name: &str,
+        configs: Vec<NodeConfig>,
+    ) -> Result<(InprocBus, SimHandle), SimError> {
+        let master = InprocBus::new(name);
+        let sim = SimRunner::new(Box::new(master.endpoint()), configs)?.spawn()?;
+        Ok((master, sim))
     }
 
     /// Start the simulator thread.
@@ -160,7 +174,8 @@ impl SimRunner {
             Injection::DriveFault { node, .. }
             | Injection::StopHeartbeat { node }
             | Injection::Mute { node }
-            | Injection::ResponseDelay { node, .. } => node,
+            | Injection::ResponseDelay { node, .. }
+            | Injection::DropRate { node, .. } => node,
         };
         let Some(node) = self.nodes.iter_mut().find(|n| n.node_id() == target) else {
             tracing::warn!(
@@ -176,6 +191,7 @@ impl SimRunner {
             }
             Injection::Mute { .. } => node.faults_mut().mute_at = Some(Duration::ZERO),
             Injection::ResponseDelay { delay, .. } => node.faults_mut().response_delay = delay,
+            Injection::DropRate { rate, .. } => node.faults_mut().drop_rate = rate.clamp(0.0, 1.0),
         }
     }
 }
