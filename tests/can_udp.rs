@@ -10,6 +10,10 @@ use cannula::can::msgpack::{encode, MAX_ENCODED_LEN};
 use cannula::can::udp::UdpBus;
 use cannula::can::{Bus, BusSpec, CanError, Frame, DEFAULT_UDP_GROUP};
 
+#[path = "can_support/alloc_counter.rs"]
+mod alloc_counter;
+use alloc_counter::allocations_in;
+
 const WAIT: Duration = Duration::from_secs(5);
 
 fn in_namespace() {
@@ -80,12 +84,20 @@ fn thousand_round_trips_between_threads() {
             slave.send(&reply).unwrap();
         }
     });
-    for i in 0..1000 {
-        master.send(&frame(0x601, i)).unwrap();
-        let r = master.recv_timeout(WAIT).unwrap().expect("reply");
-        assert_eq!(r.frame, frame(0x581, i));
-    }
+    let start = std::time::Instant::now();
+    let allocations = allocations_in(|| {
+        for i in 0..1000 {
+            master.send(&frame(0x601, i)).unwrap();
+            let r = master.recv_timeout(WAIT).unwrap().expect("reply");
+            assert_eq!(r.frame, frame(0x581, i));
+        }
+    });
+    println!("1000 UDP round trips in {:?}", start.elapsed());
     echo.join().unwrap();
+    assert_eq!(
+        allocations, 0,
+        "{allocations} allocations on the UDP send/receive path"
+    );
 }
 
 #[test]
@@ -123,4 +135,59 @@ fn bad_datagrams_and_error_frames_are_reported_and_the_bus_keeps_working() {
         bus.recv_timeout(WAIT).unwrap().unwrap().frame,
         Frame::new(0x701, &[0x05]).unwrap()
     );
+}
+
+#[test]
+#[ignore = "needs a private network namespace: tests/netns/udp_python_can.sh"]
+fn datagrams_dropped_by_the_kernel_are_reported() {
+    in_namespace();
+    let g = group(43202);
+    let mut tx = UdpBus::open(g).unwrap();
+    let mut rx = UdpBus::open(g).unwrap();
+    // Far more than the receiving socket's buffer holds while nobody reads.
+    const SENT: u32 = 20_000;
+    let send = |tx: &mut UdpBus, seq: u32| loop {
+        match tx.send(&frame(0x3B0, seq)) {
+            Ok(()) => break,
+            Err(e) if e.kind() == cannula::can::ErrorKind::TxBusy => {
+                thread::sleep(Duration::from_millis(1))
+            }
+            Err(e) => panic!("{e}"),
+        }
+    };
+    for seq in 0..SENT {
+        send(&mut tx, seq);
+    }
+    let (mut received, mut lost, mut last, mut marker_sent) = (0u64, 0u64, None, false);
+    loop {
+        match rx.recv_timeout(Duration::from_millis(200)) {
+            Ok(Some(r)) => {
+                let seq = u32::from_le_bytes(r.frame.data().try_into().unwrap());
+                assert!(
+                    last.is_none_or(|l| seq > l),
+                    "out of order: {seq} after {last:?}"
+                );
+                last = Some(seq);
+                received += 1;
+            }
+            // The kernel tells of drops with the next datagram queued after them.
+            Ok(None) if !marker_sent => {
+                send(&mut tx, SENT);
+                marker_sent = true;
+            }
+            Ok(None) => break,
+            Err(CanError::FramesLost { lost: n, .. }) => lost += n,
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert!(
+        lost > 0,
+        "no drop reported although {received} of {SENT} arrived"
+    );
+    assert_eq!(
+        last,
+        Some(SENT),
+        "the datagram sent after the drops arrived last"
+    );
+    assert_eq!(received + lost, SENT as u64 + 1);
 }

@@ -2,6 +2,7 @@
 //! bring-up of the bench's six drives into CSP, a CSP move, a fault mid-move, heartbeat loss,
 //! and SDO aborts.
 
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use cannula::can::inproc::InprocBus;
@@ -18,13 +19,49 @@ struct Rig {
     net: DriveNetwork,
     sim: SimHandle,
     axes: Vec<AxisConfig>,
+    // Last: released after the simulator has stopped.
+    _serial: MutexGuard<'static, ()>,
 }
+
+/// The rigs run one at a time: each is two real-time threads, and the machine is small and
+/// shared, so running them side by side only adds scheduling noise to timing-based behaviour.
+static SERIAL: Mutex<()> = Mutex::new(());
 
 /// Six simulated drives (nodes 1-6) and a master on a private in-process bus, brought up.
 fn rig(name: &str, tweak: impl FnOnce(&mut NetworkConfig)) -> Rig {
+    rig_with(name, 0.0, tweak)
+}
+
+/// As [`rig`], with every simulated drive losing frames (both ways) at `drop_rate`.
+fn rig_with(name: &str, drop_rate: f64, tweak: impl FnOnce(&mut NetworkConfig)) -> Rig {
+    rig_nodes(
+        name,
+        |node| {
+            node.faults.drop_rate = drop_rate;
+            node.faults.seed = 7;
+        },
+        tweak,
+    )
+}
+
+/// As [`rig`], with each simulated node's configuration adjusted by `node_tweak`.
+fn rig_nodes(
+    name: &str,
+    node_tweak: impl Fn(&mut NodeConfig),
+    tweak: impl FnOnce(&mut NetworkConfig),
+) -> Rig {
+    let serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let bus = InprocBus::new(name);
     let axes = default_axes();
-    let nodes: Vec<NodeConfig> = axes.iter().cloned().map(NodeConfig::new).collect();
+    let nodes: Vec<NodeConfig> = axes
+        .iter()
+        .cloned()
+        .map(|axis| {
+            let mut node = NodeConfig::new(axis);
+            node_tweak(&mut node);
+            node
+        })
+        .collect();
     let sim = SimRunner::new(Box::new(bus.endpoint()), nodes)
         .unwrap()
         .spawn()
@@ -38,7 +75,12 @@ fn rig(name: &str, tweak: impl FnOnce(&mut NetworkConfig)) -> Rig {
     tweak(&mut config);
     let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
     net.bring_up().unwrap();
-    Rig { net, sim, axes }
+    Rig {
+        net,
+        sim,
+        axes,
+        _serial: serial,
+    }
 }
 
 /// Run `n` cycles at the cycle period; `each(net, i)` sets targets before each exchange.
@@ -130,7 +172,9 @@ fn csp_move_measured_positions_follow_the_targets() {
         t
     };
     let mut max_error = [0i64; 6];
-    let mut trailing = [false; 6];
+    // Cycles in mid-move where the measurement trailed the target, per drive.
+    let mut trailing = [0usize; 6];
+    let moving = 50..steps - 50;
     let mut events = Vec::new();
     let mut next = Instant::now();
     for k in 0..steps + 150 {
@@ -141,9 +185,8 @@ fn csp_move_measured_positions_follow_the_targets() {
             let st = rig.net.status(i).unwrap();
             let e = (st.target_position as i64 - st.actual_position as i64).abs();
             *err = (*err).max(e);
-            // In mid-move the measurement lags behind the target.
-            if k == steps / 2 && st.actual_position < st.target_position {
-                *trail = true;
+            if moving.contains(&k) && st.actual_position < st.target_position {
+                *trail += 1;
             }
         }
         next += CYCLE;
@@ -175,9 +218,13 @@ fn csp_move_measured_positions_follow_the_targets() {
             "drive {i}: max tracking error {}",
             max_error[i]
         );
+        // In motion the measurement lags behind the target (the drive's servo lag); scheduling
+        // jitter can let a drive that extrapolates get ahead now and then, so not every cycle.
         assert!(
+            trailing[i] * 10 >= moving.len() * 6,
+            "drive {i}: trailed in only {} of {} moving cycles",
             trailing[i],
-            "drive {i}: measured position should trail the target in motion"
+            moving.len()
         );
     }
 }
@@ -312,5 +359,74 @@ fn sdo_to_a_missing_object_returns_the_decoded_abort() {
     assert!(
         !events.iter().any(|e| matches!(e, DriveEvent::Fault { .. })),
         "{events:?}"
+    );
+}
+
+#[test]
+fn bring_up_and_cycle_survive_lost_frames() {
+    // 2 % of frames lost in each direction: SDO transfers and boot-ups are retried.
+    let mut rig = rig_with("drives-sim-drops", 0.02, |c| c.sdo_retries = 5);
+    assert_eq!(rig.net.phase(), Phase::Running);
+    let start = rig.net.status(0).unwrap().actual_position;
+    let events = cycles(&mut rig.net, 200, |net, k| {
+        net.set_target(0, start + 10 * k as i32)
+    });
+    assert!(
+        !events.iter().any(|e| matches!(e, DriveEvent::Fault { .. })),
+        "{events:?}"
+    );
+    // Hold the last target until the stage has arrived (it trails by its lag).
+    let goal = start + 10 * 199;
+    for _ in 0..250 {
+        cycles(&mut rig.net, 1, |net, _| net.set_target(0, goal));
+        if (rig.net.status(0).unwrap().actual_position - goal).abs() < 20 {
+            break;
+        }
+    }
+    let st = rig.net.status(0).unwrap();
+    assert_eq!(st.state, Some(State::OperationEnabled));
+    assert!((st.actual_position - goal).abs() < 20, "{st:?}");
+}
+
+#[test]
+fn a_target_jump_raises_the_following_error_bit_then_a_following_error_fault() {
+    // Following-error window 5000 counts, tolerated for 40 ms before the drive faults.
+    let mut rig = rig_nodes(
+        "drives-sim-following",
+        |node| node.following_error_timeout_ms = 40,
+        |_| {},
+    );
+    let start = rig.net.status(0).unwrap().actual_position;
+    // 20 mm in one cycle: far beyond the 20 mm/s the stage can do.
+    let events = cycles(&mut rig.net, 100, |net, _| {
+        net.set_target(0, start + 20_000)
+    });
+    let first = |pred: &dyn Fn(&DriveEvent) -> bool| events.iter().position(pred);
+    let bit = first(&|e| matches!(e, DriveEvent::FollowingError { node: 1, .. }));
+    let emcy = first(
+        &|e| matches!(e, DriveEvent::Emcy { node: 1, emcy } if emcy.code == code::FOLLOWING_ERROR),
+    );
+    let fault = first(&|e| matches!(e, DriveEvent::Fault { node: 1, .. }));
+    assert!(
+        bit.is_some() && emcy.is_some() && fault.is_some(),
+        "{events:?}"
+    );
+    assert!(
+        bit < fault,
+        "statusword bit 13 is seen before the fault: {events:?}"
+    );
+    if let Some(DriveEvent::FollowingError {
+        target_position,
+        actual_position,
+        ..
+    }) = bit.map(|i| events[i])
+    {
+        assert_eq!(target_position, start + 20_000);
+        assert!(actual_position < target_position - 5000);
+    }
+    assert_eq!(rig.net.status(0).unwrap().state, Some(State::Fault));
+    assert_eq!(
+        rig.net.status(0).unwrap().last_emcy.unwrap().name(),
+        "following error"
     );
 }

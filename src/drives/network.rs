@@ -83,6 +83,8 @@ struct Drive {
     enable: bool,
     booted: bool,
     statusword: Option<u16>,
+    /// A statusword arrived that the state driver has not seen yet.
+    fresh: bool,
     actual: i32,
     target: i32,
     last_feedback: Option<Instant>,
@@ -180,15 +182,12 @@ impl DriveNetwork {
                 node,
                 sdo: SdoClient::new(node, config.sdo_timeout),
                 sdo_done: None,
-                driver: StateDriver::new(
-                    node.get(),
-                    State::OperationEnabled,
-                    config.transition_timeout,
-                ),
+                driver: state_driver(node.get(), config.transition_timeout),
                 driver_error: None,
                 enable: false,
                 booted: false,
                 statusword: None,
+                fresh: false,
                 actual: 0,
                 target: 0,
                 last_feedback: None,
@@ -343,6 +342,7 @@ impl DriveNetwork {
         let node = d.node.get();
         let before = d.state();
         d.statusword = Some(feedback.statusword);
+        d.fresh = true;
         d.actual = feedback.actual_position;
         d.last_feedback = Some(now);
         let after = d.state();
@@ -505,8 +505,12 @@ impl DriveNetwork {
         {
             d.enable = false;
         }
+        // Step the state driver only on a statusword it has not seen: the answer to a
+        // controlword comes a cycle (or, on a busy bus, more) later, and stepping on stale
+        // statuswords would repeat commands and use up the fault resets before the drive reacts.
+        let fresh = std::mem::take(&mut d.fresh);
         let controlword = match (d.enable, d.statusword) {
-            (true, Some(sw)) => match d.driver.step(sw, now) {
+            (true, Some(sw)) if fresh => match d.driver.step(sw, now) {
                 Ok(DriveStep::Reached(cw) | DriveStep::Send(cw)) => cw.0,
                 Err(error) => {
                     let stuck_in = d.state();
@@ -522,7 +526,7 @@ impl DriveNetwork {
                     0
                 }
             },
-            (true, None) => d.driver.last_controlword().0,
+            (true, _) => d.driver.last_controlword().0,
             // Disable voltage: the safe command for a drive the master does not enable.
             (false, _) => 0,
         };
@@ -542,7 +546,7 @@ impl DriveNetwork {
         let slot = self.slot(node)?;
         let timeout = self.config.transition_timeout;
         let d = &mut self.drives[slot];
-        d.driver = StateDriver::new(node, State::OperationEnabled, timeout);
+        d.driver = state_driver(node, timeout);
         d.driver_error = None;
         d.enable = true;
         Ok(())
@@ -607,6 +611,38 @@ impl DriveNetwork {
         }
     }
 
+    /// One blocking SDO transfer, repeated up to `config.sdo_retries` times when the server
+    /// does not answer in time (a lost frame); aborts and protocol errors are not retried.
+    fn sdo_transfer(
+        &mut self,
+        node: u8,
+        index: u16,
+        sub: u8,
+        write: Option<&[u8]>,
+        step: &'static str,
+    ) -> Result<(), DrivesError> {
+        let slot = self.slot(node)?;
+        let mut attempts_left = self.config.sdo_retries;
+        loop {
+            let now = Instant::now();
+            let client = &mut self.drives[slot].sdo;
+            let frame = match write {
+                Some(data) => client.download(index, sub, data, now),
+                None => client.upload(index, sub, now),
+            }
+            .map_err(|source| DrivesError::Sdo { node, step, source })?;
+            self.drives[slot].sdo_done = None;
+            self.send(&frame, "send an SDO request")?;
+            match self.wait_sdo(slot, step) {
+                Err(DrivesError::Sdo {
+                    source: SdoError::Timeout { .. },
+                    ..
+                }) if attempts_left > 0 => attempts_left -= 1,
+                other => return other,
+            }
+        }
+    }
+
     /// Read `index:sub` of `node` by SDO (blocking); copies the value into `out` and returns its
     /// length (longer values are truncated to `out`).
     pub fn sdo_upload(
@@ -616,16 +652,8 @@ impl DriveNetwork {
         sub: u8,
         out: &mut [u8],
     ) -> Result<usize, DrivesError> {
-        let slot = self.slot(node)?;
-        let step = "SDO upload";
-        let frame = self.drives[slot]
-            .sdo
-            .upload(index, sub, Instant::now())
-            .map_err(|source| DrivesError::Sdo { node, step, source })?;
-        self.drives[slot].sdo_done = None;
-        self.send(&frame, "send an SDO request")?;
-        self.wait_sdo(slot, step)?;
-        let data = self.drives[slot].sdo.data();
+        self.sdo_transfer(node, index, sub, None, "SDO upload")?;
+        let data = self.drives[self.slot(node)?].sdo.data();
         let n = data.len().min(out.len());
         out[..n].copy_from_slice(&data[..n]);
         Ok(data.len())
@@ -639,7 +667,7 @@ impl DriveNetwork {
         sub: u8,
         data: &[u8],
     ) -> Result<(), DrivesError> {
-        self.sdo_download_step(node, index, sub, data, "SDO download")
+        self.sdo_transfer(node, index, sub, Some(data), "SDO download")
     }
 
     fn sdo_download_step(
@@ -650,14 +678,7 @@ impl DriveNetwork {
         data: &[u8],
         step: &'static str,
     ) -> Result<(), DrivesError> {
-        let slot = self.slot(node)?;
-        let frame = self.drives[slot]
-            .sdo
-            .download(index, sub, data, Instant::now())
-            .map_err(|source| DrivesError::Sdo { node, step, source })?;
-        self.drives[slot].sdo_done = None;
-        self.send(&frame, "send an SDO request")?;
-        self.wait_sdo(slot, step)
+        self.sdo_transfer(node, index, sub, Some(data), step)
     }
 
     fn sdo_read_u32(&mut self, node: u8, index: u16, sub: u8) -> Result<u32, DrivesError> {
@@ -696,6 +717,7 @@ impl DriveNetwork {
             self.send(&reset, "send NMT reset node")?;
         }
         let deadline = Instant::now() + self.config.boot_timeout;
+        let mut resend_at = Instant::now() + self.config.boot_timeout / 4;
         while self.drives.iter().any(|d| !d.booted) {
             if Instant::now() >= deadline {
                 return Err(DrivesError::BootTimeout {
@@ -707,6 +729,17 @@ impl DriveNetwork {
                         .collect(),
                     timeout: self.config.boot_timeout,
                 });
+            }
+            // A boot-up can be lost like any frame: ask the silent nodes again now and then.
+            if Instant::now() >= resend_at {
+                resend_at += self.config.boot_timeout / 4;
+                for i in 0..self.drives.len() {
+                    if !self.drives[i].booted {
+                        let node = self.drives[i].node;
+                        let reset = NmtRequest::to_node(NmtCommand::ResetNode, node).encode();
+                        self.send(&reset, "send NMT reset node")?;
+                    }
+                }
             }
             self.pump(deadline)?;
         }
@@ -797,6 +830,7 @@ impl DriveNetwork {
             let actual = self.sdo_read_u32(node.get(), 0x6064, 0)? as i32;
             let d = &mut self.drives[slot];
             d.statusword = Some(statusword);
+            d.fresh = true;
             d.actual = actual;
             d.target = actual;
         }
@@ -833,7 +867,7 @@ impl DriveNetwork {
         }
         let timeout = self.config.transition_timeout;
         for d in &mut self.drives {
-            d.driver = StateDriver::new(d.node.get(), State::OperationEnabled, timeout);
+            d.driver = state_driver(d.node.get(), timeout);
             d.driver_error = None;
             d.enable = true;
         }
@@ -884,6 +918,14 @@ impl DriveNetwork {
             }
         }
     }
+}
+
+/// Fault resets (rising edges of bit 7) tried per enable before giving up.
+const FAULT_RESETS: u8 = 3;
+
+/// A state driver toward operation enabled.
+fn state_driver(node: u8, timeout: Duration) -> StateDriver {
+    StateDriver::new(node, State::OperationEnabled, timeout).with_fault_resets(FAULT_RESETS)
 }
 
 /// 0x60C2 (value, power of ten) for a cycle: milliseconds when whole, else 100 µs units.
