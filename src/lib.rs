@@ -9,6 +9,7 @@
 //! - [`drives`]: the CANopen master of a bus of CiA 402 drives (bring-up, cyclic CSP exchange).
 //! - [`cia402`]: the CiA 402 drive profile (state machine, modes, axis units), sans-IO.
 //! - [`sim`]: simulated CiA 402 drives for tests and the built-in simulator.
+//! - [`record`]: MCAP recording of runs (writer thread, loop-side rings) and crash recovery.
 //! - [`cli`]: the subcommands' implementations behind the thin `cannula` binary.
 
 pub mod can;
@@ -18,4 +19,5 @@ pub mod cli;
 pub mod config;
 pub mod drives;
 pub mod kinematics;
+pub mod record;
 pub mod sim;

@@ -22,6 +22,8 @@ enum Command {
     Can(cannula::cli::can::CanArgs),
     /// CANopen master runs: bring up the drives on a bus and move them (JSON lines).
     Drives(cannula::cli::drives::DrivesArgs),
+    /// Turn a recording left by a crash (NAME.mcap.partial) into a valid NAME.mcap.
+    Recover(cannula::cli::recover::RecoverArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -45,5 +47,6 @@ fn main() -> anyhow::Result<()> {
         Command::Sim(args) => cannula::cli::sim::run(args),
         Command::Can(args) => cannula::cli::can::run(args),
         Command::Drives(args) => cannula::cli::drives::run(args),
+        Command::Recover(args) => cannula::cli::recover::run(args),
     }
 }

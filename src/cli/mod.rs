@@ -3,4 +3,5 @@
 pub mod can;
 pub mod drives;
 pub mod kin;
+pub mod recover;
 pub mod sim;
