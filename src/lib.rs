@@ -10,6 +10,7 @@
 //! - [`cia402`]: the CiA 402 drive profile (state machine, modes, axis units), sans-IO.
 //! - [`sim`]: simulated CiA 402 drives for tests and the built-in simulator.
 //! - [`record`]: MCAP recording of runs (writer thread, loop-side rings) and crash recovery.
+//! - [`server`]: the operator interface (JSON lines over a Unix socket and loopback TCP).
 //! - [`cli`]: the subcommands' implementations behind the thin `cannula` binary.
 
 pub mod can;
@@ -20,4 +21,5 @@ pub mod config;
 pub mod drives;
 pub mod kinematics;
 pub mod record;
+pub mod server;
 pub mod sim;

@@ -24,6 +24,8 @@ enum Command {
     Drives(cannula::cli::drives::DrivesArgs),
     /// Turn a recording left by a crash (NAME.mcap.partial) into a valid NAME.mcap.
     Recover(cannula::cli::recover::RecoverArgs),
+    /// Operator client: talk to a running daemon (status, moves, jog, watch, raw).
+    Ctl(cannula::cli::ctl::CtlArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -48,5 +50,6 @@ fn main() -> anyhow::Result<()> {
         Command::Can(args) => cannula::cli::can::run(args),
         Command::Drives(args) => cannula::cli::drives::run(args),
         Command::Recover(args) => cannula::cli::recover::run(args),
+        Command::Ctl(args) => cannula::cli::ctl::run(args),
     }
 }

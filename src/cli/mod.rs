@@ -2,6 +2,7 @@
 
 pub mod can;
 pub mod drives;
+pub mod ctl;
 pub mod kin;
 pub mod recover;
 pub mod sim;
