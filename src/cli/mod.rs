@@ -1,8 +1,8 @@
 //! Implementations of the `cannula` subcommands; `src/main.rs` only parses and dispatches.
 
 pub mod can;
-pub mod drives;
 pub mod ctl;
+pub mod drives;
 pub mod kin;
 pub mod recover;
 pub mod sim;
