@@ -7,7 +7,6 @@ use std::time::{Duration, Instant};
 
 use cannula::can::inproc::InprocBus;
 use cannula::canopen::emcy::code;
-use cannula::canopen::NodeId;
 use cannula::cia402::{AxisConfig, State};
 use cannula::drives::{DriveEvent, DriveNetwork, DrivesError, NetworkConfig, Phase};
 use cannula::sim::config::default_axes;
@@ -66,12 +65,7 @@ fn rig_nodes(
         .unwrap()
         .spawn()
         .unwrap();
-    let mut config = NetworkConfig::new(
-        axes.iter()
-            .map(|a| NodeId::new(a.node_id).unwrap())
-            .collect(),
-        CYCLE,
-    );
+    let mut config = NetworkConfig::from_axes(&axes, CYCLE).unwrap();
     tweak(&mut config);
     let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
     net.bring_up().unwrap();
@@ -115,6 +109,7 @@ fn six_drives_come_up_from_power_on_to_operation_enabled_in_csp() {
         let st = rig.net.status(i).unwrap();
         assert_eq!(st.state, Some(State::OperationEnabled), "{st:?}");
         assert!(!st.heartbeat_lost);
+        assert!(st.feedback_age(Instant::now()).unwrap() < Duration::from_secs(1));
     }
     // The simulator agrees, and the drives report CSP in 0x6061 and the cycle in 0x60C2.
     std::thread::sleep(Duration::from_millis(10));
@@ -428,5 +423,26 @@ fn a_target_jump_raises_the_following_error_bit_then_a_following_error_fault() {
     assert_eq!(
         rig.net.status(0).unwrap().last_emcy.unwrap().name(),
         "following error"
+    );
+}
+
+#[test]
+fn shutdown_disables_every_drive_and_stops_the_pdos() {
+    let mut rig = rig("drives-sim-shutdown", |_| {});
+    cycles(&mut rig.net, 20, |_, _| {});
+    assert_eq!(rig.net.shutdown().unwrap(), Vec::<u8>::new());
+    assert_eq!(rig.net.phase(), Phase::PreOperational);
+    std::thread::sleep(Duration::from_millis(20));
+    for s in rig.sim.status() {
+        assert_eq!(s.state, State::SwitchOnDisabled, "{s:?}");
+        assert_eq!(
+            s.nmt,
+            cannula::canopen::nmt::NmtState::PreOperational,
+            "{s:?}"
+        );
+    }
+    assert!(
+        rig.net.exchange(Instant::now()).is_err(),
+        "no cycle after shutdown"
     );
 }

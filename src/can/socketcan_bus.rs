@@ -7,6 +7,10 @@
 //! and frames the kernel dropped because the socket queue overflowed are reported
 //! (`SO_RXQ_OVFL`) as [`CanError::FramesLost`]. The kernel reports drops with the next frame
 //! it queues after them, so the error comes just before that frame.
+//!
+//! Sending never blocks: a full transmit queue is [`CanError::TxBusy`]. Linux gives CAN
+//! interfaces a queue of 10 frames by default, less than one 500 Hz cycle of six drives plus
+//! SDO traffic, so the bench should raise it (`ip link set can0 txqueuelen 100`).
 
 use std::io;
 use std::os::fd::AsRawFd;
@@ -40,6 +44,11 @@ impl SocketCanBus {
     pub fn open(interface: &str) -> Result<SocketCanBus, CanError> {
         probe_af_can(interface)?;
         let socket = CanSocket::open(interface).map_err(|e| match e.raw_os_error() {
+            // The kernel says ENODEV both for a missing interface and for binding to a non-CAN
+            // one (lo, eth0): tell them apart.
+            Some(libc::ENODEV) if interface_exists(interface) => CanError::NotCanInterface {
+                interface: interface.to_owned(),
+            },
             Some(libc::ENODEV) => CanError::NoSuchInterface {
                 interface: interface.to_owned(),
             },
@@ -107,12 +116,25 @@ impl SocketCanBus {
     }
 
     fn io_error(&self, op: &'static str, source: io::Error) -> CanError {
+        if source.raw_os_error() == Some(libc::ENETDOWN) {
+            return CanError::InterfaceDown {
+                bus: self.label.clone(),
+            };
+        }
         CanError::Io {
             bus: self.label.clone(),
             op,
             source,
         }
     }
+}
+
+fn interface_exists(interface: &str) -> bool {
+    let Ok(name) = std::ffi::CString::new(interface) else {
+        return false;
+    };
+    // SAFETY: `name` is a valid NUL-terminated string for the duration of the call.
+    unsafe { libc::if_nametoindex(name.as_ptr()) != 0 }
 }
 
 /// `socket(AF_CAN)` fails with EAFNOSUPPORT on kernels without CAN; say so instead of errno 97.

@@ -73,6 +73,15 @@ pub struct DriveStatus {
     pub enable_requested: bool,
 }
 
+impl DriveStatus {
+    /// How old the last TPDO1 is at `now` (`None` before the first one): a drive whose feedback
+    /// is more than a cycle or two old is not answering its SYNCs.
+    pub fn feedback_age(&self, now: Instant) -> Option<Duration> {
+        self.last_feedback
+            .map(|at| now.saturating_duration_since(at))
+    }
+}
+
 struct Drive {
     node: NodeId,
     sdo: SdoClient,
@@ -295,6 +304,19 @@ impl DriveNetwork {
         self.bus.send(frame).map_err(bus_error(action))
     }
 
+    /// Send a cyclic frame: a full transmit queue or a bus fault loses this frame (reported as
+    /// an event; the next cycle sends fresh data anyway), only transport failure is an error.
+    fn send_cyclic(&mut self, frame: &Frame, action: &'static str) -> Result<(), DrivesError> {
+        match self.bus.send(frame) {
+            Ok(()) => Ok(()),
+            Err(e) if e.is_recoverable() => {
+                self.push_event(DriveEvent::Bus { kind: e.kind() });
+                Ok(())
+            }
+            Err(e) => Err(bus_error(action)(e)),
+        }
+    }
+
     // ---------------------------------------------------------------- receive side
 
     /// Route one received frame into per-drive state.
@@ -491,10 +513,10 @@ impl DriveNetwork {
         for slot in 0..self.drives.len() {
             let command = self.next_command(slot, now);
             let node = self.drives[slot].node;
-            self.send(&command.encode(node), "send an RPDO")?;
+            self.send_cyclic(&command.encode(node), "send an RPDO")?;
         }
         let sync = self.sync.next_frame();
-        self.send(&sync, "send SYNC")
+        self.send_cyclic(&sync, "send SYNC")
     }
 
     /// The RPDO contents for one drive this cycle.
@@ -743,11 +765,10 @@ impl DriveNetwork {
             }
             self.pump(deadline)?;
         }
-        let timeout = self.config.heartbeat_timeout;
         let now = Instant::now();
         for d in &self.drives {
-            // Count from now: a drive that boots but never sends a heartbeat is still caught.
-            self.heartbeat.watch_from(d.node, timeout, now);
+            // Monitoring starts once the drive has its producer time (see `configure`).
+            self.heartbeat.unwatch(d.node);
         }
         if let Some(producer) = &mut self.master_heartbeat {
             producer.restart(now);
@@ -826,6 +847,10 @@ impl DriveNetwork {
                     }
                 }
             }
+            // 0x1017 is written: from now on a heartbeat is due every producer period. Count
+            // from now, so a drive that never sends one is still caught.
+            self.heartbeat
+                .watch_from(node, self.config.heartbeat_timeout, Instant::now());
             let statusword = self.sdo_read_u32(node.get(), 0x6041, 0)? as u16;
             let actual = self.sdo_read_u32(node.get(), 0x6064, 0)? as i32;
             let d = &mut self.drives[slot];
@@ -917,6 +942,46 @@ impl DriveNetwork {
                 next = now;
             }
         }
+    }
+
+    /// Orderly stop: disable voltage on every drive (through the cyclic exchange, for at most
+    /// `config.transition_timeout`), then NMT enter pre-operational so PDOs stop. Blocking.
+    /// Returns the nodes that were still enabled when the time ran out (empty when all stopped).
+    pub fn shutdown(&mut self) -> Result<Vec<u8>, DrivesError> {
+        let mut still_enabled = Vec::new();
+        if matches!(self.phase, Phase::Operational | Phase::Running) {
+            self.disable_all();
+            let started = Instant::now();
+            loop {
+                self.exchange(Instant::now())?;
+                let enabled = |d: &Drive| {
+                    matches!(
+                        d.state(),
+                        Some(State::OperationEnabled | State::QuickStopActive)
+                    )
+                };
+                if !self.drives.iter().any(enabled) {
+                    break;
+                }
+                if started.elapsed() > self.config.transition_timeout {
+                    still_enabled = self
+                        .drives
+                        .iter()
+                        .filter(|d| enabled(d))
+                        .map(|d| d.node.get())
+                        .collect();
+                    break;
+                }
+                std::thread::sleep(self.config.cycle);
+            }
+        }
+        for i in 0..self.drives.len() {
+            let node = self.drives[i].node;
+            let preop = NmtRequest::to_node(NmtCommand::EnterPreOperational, node).encode();
+            self.send(&preop, "send NMT enter pre-operational")?;
+        }
+        self.phase = Phase::PreOperational;
+        Ok(still_enabled)
     }
 }
 
