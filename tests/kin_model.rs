@@ -38,12 +38,13 @@ fn tube(od: f64, id: f64, ls: f64, lc: f64, kappa: f64, min: f64) -> TubeConfig 
     }
 }
 
+/// Configurations off the kinks of the map (no two cut points coincide, none on the plate).
 fn configs() -> Vec<Joints> {
     vec![
-        Joints::new(&[-150.0, -110.0, -70.0], &[0.3, 1.9, -0.7]).unwrap(),
-        Joints::new(&[-185.0, -130.0, -100.0], &[0.0, 2.8, 3.0]).unwrap(),
-        Joints::new(&[-180.0, -150.0, -120.0], &[1.0, -2.0, 0.5]).unwrap(),
-        Joints::new(&[-110.0, -60.0, -30.0], &[3.1, 0.2, -3.1]).unwrap(),
+        Joints::new(&[-150.0, -110.0, -72.0], &[0.3, 1.9, -0.7]).unwrap(),
+        Joints::new(&[-185.3, -131.7, -101.1], &[0.0, 2.8, 3.0]).unwrap(),
+        Joints::new(&[-178.9, -147.2, -118.6], &[1.0, -2.0, 0.5]).unwrap(),
+        Joints::new(&[-111.3, -61.7, -31.9], &[3.1, 0.2, -3.1]).unwrap(),
     ]
 }
 

@@ -177,11 +177,29 @@ impl Model {
         while iterations < max_it {
             iterations += 1;
             let step = newton_step(&hess, &grad, n);
+            let size = (0..n).map(|i| step[i].abs()).fold(0.0, f64::max);
+            if size < tol {
+                // Converged: the step is below tolerance, so the Hessian and gradient at the
+                // current angles stand for the solution (a warm start usually stops here).
+                for i in 0..n {
+                    theta[i] += step[i];
+                }
+                last_step = size;
+                converged = true;
+                break;
+            }
             let slope: f64 = (0..n).map(|i| grad[i] * step[i]).sum();
-            // Backtracking (Armijo) on the energy; tiny steps are taken whole (round-off level).
+            // Backtracking (Armijo) on the energy; steps within the quadratic basin (small)
+            // are taken whole.
             let mut t = 1.0;
             let mut trial = theta;
             loop {
+                if size < 1e-3 {
+                    for i in 0..n {
+                        trial[i] = theta[i] + step[i];
+                    }
+                    break;
+                }
                 for i in 0..n {
                     trial[i] = theta[i] + t * step[i];
                 }

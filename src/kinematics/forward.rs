@@ -129,13 +129,17 @@ impl Model {
     /// Bending strain of each tube, `(OD/2) |k_j - kappa_ij u(theta_i)|`, maximised over regions.
     pub fn max_strain(&self, eq: &Equilibrium) -> [f64; MAX_TUBES] {
         let mut out = [0.0f64; MAX_TUBES];
+        let mut sc = [(0.0, 0.0); MAX_TUBES];
+        for i in 0..self.n {
+            sc[i] = eq.theta_rad[i].sin_cos();
+        }
         for r in eq.regions.as_slice() {
             for (i, m) in out.iter_mut().enumerate().take(self.n) {
                 if !r.has_tube(i) {
                     continue;
                 }
                 let k = r.precurvature_per_mm[i];
-                let (s, c) = eq.theta_rad[i].sin_cos();
+                let (s, c) = sc[i];
                 let dx = r.curvature_per_mm[0] - k * c;
                 let dy = r.curvature_per_mm[1] - k * s;
                 let strain = 0.5 * self.tubes[i].outer_diameter_mm * (dx * dx + dy * dy).sqrt();

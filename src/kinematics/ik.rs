@@ -387,6 +387,9 @@ impl Model {
         let mut cost = res.cost();
         let mut lambda = options.initial_damping;
         let mut iterations = 0;
+        let mut jr = [[0.0; MAX_JOINTS]; 6];
+        let mut a = [[0.0; MAX_JOINTS]; MAX_JOINTS];
+        let mut need_jacobian = true;
         let mut converged = false;
         let reached = |r: &Residual| {
             r.position_error <= options.position_tolerance_mm
@@ -399,47 +402,57 @@ impl Model {
                 break;
             }
             iterations += 1;
-            let sol = self.solution_light(eq, tip);
-            let jac = match self.jacobian(&q, &sol) {
-                Ok(j) => j,
-                Err(_) => break,
-            };
-            // Residual Jacobian rows (m x 2n).
-            let mut jr = [[0.0; MAX_JOINTS]; 6];
-            let z = tip.rotation * Vector3::z();
-            for c in 0..nj {
-                let v = jac.linear.column(c);
-                let om = Vector3::new(
-                    jac.angular[(0, c)],
-                    jac.angular[(1, c)],
-                    jac.angular[(2, c)],
-                );
-                jr[0][c] = v[0];
-                jr[1][c] = v[1];
-                jr[2][c] = v[2];
-                if res.m == 6 {
-                    let d = if target.roll_rad.is_some() {
-                        om
-                    } else {
-                        om.cross(&z)
-                    };
-                    jr[3][c] = w * d.x;
-                    jr[4][c] = w * d.y;
-                    jr[5][c] = w * d.z;
+            // The Jacobian is refreshed only when the last step converged slowly: near the
+            // target the previous one is accurate enough and costs 5x an evaluation.
+            let fresh = need_jacobian;
+            if need_jacobian {
+                let sol = self.solution_light(eq, tip);
+                let jac = match self.jacobian(&q, &sol) {
+                    Ok(j) => j,
+                    Err(_) => break,
+                };
+                // Residual Jacobian rows (m x 2n).
+                let z = tip.rotation * Vector3::z();
+                for c in 0..nj {
+                    let v = jac.linear.column(c);
+                    let om = Vector3::new(
+                        jac.angular[(0, c)],
+                        jac.angular[(1, c)],
+                        jac.angular[(2, c)],
+                    );
+                    jr[0][c] = v[0];
+                    jr[1][c] = v[1];
+                    jr[2][c] = v[2];
+                    if res.m == 6 {
+                        let d = if target.roll_rad.is_some() {
+                            om
+                        } else {
+                            om.cross(&z)
+                        };
+                        jr[3][c] = w * d.x;
+                        jr[4][c] = w * d.y;
+                        jr[5][c] = w * d.z;
+                    }
                 }
+                for i in 0..nj {
+                    for k in i..nj {
+                        let s: f64 = (0..res.m).map(|r| jr[r][i] * jr[r][k]).sum();
+                        a[i][k] = s;
+                        a[k][i] = s;
+                    }
+                }
+                need_jacobian = false;
             }
-            let mut a = [[0.0; MAX_JOINTS]; MAX_JOINTS];
             let mut g = [0.0; MAX_JOINTS];
             for i in 0..nj {
-                for k in i..nj {
-                    let s: f64 = (0..res.m).map(|r| jr[r][i] * jr[r][k]).sum();
-                    a[i][k] = s;
-                    a[k][i] = s;
-                }
                 g[i] = (0..res.m).map(|r| jr[r][i] * res.r[r]).sum();
             }
             let gmax = g[..nj].iter().fold(0.0f64, |m, v| m.max(v.abs()));
             if gmax < 1e-15 {
+                if !fresh {
+                    need_jacobian = true;
+                    continue;
+                }
                 converged = true; // stationary: a local minimum of the residual
                 break;
             }
@@ -479,6 +492,7 @@ impl Model {
                     let tres = self.residual(target, &ttip, w);
                     let tcost = tres.cost();
                     if tcost < cost {
+                        need_jacobian = tcost > 1e-4 * cost;
                         q = trial;
                         eq = teq;
                         tip = ttip;
@@ -490,6 +504,11 @@ impl Model {
                     }
                 }
                 lambda *= 10.0;
+            }
+            if !accepted && !fresh {
+                need_jacobian = true;
+                lambda = options.initial_damping;
+                continue;
             }
             if !accepted {
                 // No descent even with heavy damping: a local minimum (or a bound) stops us.

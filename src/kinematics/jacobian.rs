@@ -1,18 +1,19 @@
 //! The Jacobian of the tip pose with respect to all 2n joints.
 //!
 //! From `grad E(theta; alpha, beta) = 0` at the equilibrium: `d theta / d alpha = H^-1 K_t`
-//! (`K_t = diag(GJ_i / Ls_i)`) and `d theta / d beta = -H^-1 d(grad E)/d beta`. The pose's
-//! partial derivatives at fixed angles, and `d(grad E)/d beta` (the region lengths move with
-//! beta), are central differences of closed-form maps, with no equilibrium solve in them.
+//! (`K_t = diag(GJ_i / Ls_i)`) and `d theta / d beta = -H^-1 d(grad E)/d beta`. The
+//! extension derivatives at fixed angles are analytic (a cut point moving grows one region and
+//! shrinks the next); the pose's derivatives in the angles at fixed regions are central
+//! differences of the closed-form product of arcs (no equilibrium solve in them).
 
 use nalgebra::{Isometry3, SMatrix, Vector3};
 
+use super::forward::arc_transform;
 use super::linalg::lu_solve;
-use super::{ForwardSolution, Joints, KinError, Model, MAX_TUBES};
+use super::{ForwardSolution, Joints, KinError, Model, MAX_REGIONS, MAX_TUBES};
 
-/// Step of the central differences in the angles (rad) and extensions (mm).
+/// Step of the central differences in the angles (rad).
 const H_THETA: f64 = 1e-6;
-const H_BETA: f64 = 1e-6;
 
 /// Tip velocity per joint velocity, in the base frame. Columns `0..n` are `beta_1..beta_n`
 /// (mm/mm and rad/mm), columns `n..2n` are `alpha_1..alpha_n` (mm/rad and rad/rad).
@@ -67,30 +68,71 @@ impl Model {
             (dv_dtheta[i], dw_dtheta[i]) = central_twist(&plus, &minus, H_THETA);
         }
 
-        // Pose and gradient sensitivity to the extensions at fixed angles.
+        // Pose and gradient sensitivity to the extensions at fixed angles, analytic: an
+        // extension moves its tube's cut points (curve start, tip), growing the region before a
+        // cut and shrinking the one after it. Prefix poses give each boundary frame. Where two
+        // cut points coincide (or one sits on the plate) the map has a kink: this is one side.
+        let regs = eq.regions.as_slice();
+        let mut prefix = [Isometry3::identity(); MAX_REGIONS + 1];
+        for (j, r) in regs.iter().enumerate() {
+            prefix[j + 1] = prefix[j] * arc_transform(r.curvature_per_mm, r.length_mm);
+        }
+        let tip = prefix[regs.len()].translation.vector;
+        // Per unit length of region j, its contribution to the energy gradient.
+        let mut grad_density = [[0.0; MAX_TUBES]; MAX_REGIONS];
+        let mut sc = [(0.0, 0.0); MAX_TUBES];
+        for i in 0..n {
+            sc[i] = theta[i].sin_cos();
+        }
+        for (j, r) in regs.iter().enumerate() {
+            let (mx, my) = (r.curvature_per_mm[0], r.curvature_per_mm[1]); // m_j / B_j
+            for i in 0..n {
+                let a = self.tubes[i].bending_stiffness * r.precurvature_per_mm[i];
+                let (s, c) = sc[i];
+                grad_density[j][i] = -a * (-mx * s + my * c);
+            }
+        }
         let mut dv_dbeta = [Vector3::zeros(); MAX_TUBES];
         let mut dw_dbeta = [Vector3::zeros(); MAX_TUBES];
         // Right-hand sides of H X = [ -dgrad/dbeta | K_t ].
         let mut rhs = [[0.0; 2 * MAX_TUBES]; MAX_TUBES];
-        let mut grad_p = [0.0; MAX_TUBES];
-        let mut grad_m = [0.0; MAX_TUBES];
-        let mut scratch = [[0.0; MAX_TUBES]; MAX_TUBES];
         for k in 0..n {
-            let mut qp = *q;
-            qp.beta_mm[k] += H_BETA;
-            let mut rp = self.regions(&qp);
-            let plus = self.tip_pose_at(&mut rp, &theta);
-            self.energy_derivatives(&rp, &q.alpha_rad, &theta, &mut grad_p, &mut scratch);
-            let mut qm = *q;
-            qm.beta_mm[k] -= H_BETA;
-            let mut rm = self.regions(&qm);
-            let minus = self.tip_pose_at(&mut rm, &theta);
-            self.energy_derivatives(&rm, &q.alpha_rad, &theta, &mut grad_m, &mut scratch);
-            (dv_dbeta[k], dw_dbeta[k]) = central_twist(&plus, &minus, H_BETA);
-            for i in 0..n {
-                rhs[i][k] = -(grad_p[i] - grad_m[i]) / (2.0 * H_BETA);
+            let t = &self.tubes[k];
+            for cut in [
+                q.beta_mm[k] + t.straight_length_mm,
+                q.beta_mm[k] + t.length_mm(),
+            ] {
+                if cut <= 0.0 {
+                    continue;
+                }
+                // The region that ends at this cut.
+                let Some(j) = regs
+                    .iter()
+                    .position(|r| (r.start_mm + r.length_mm - cut).abs() < 1e-9)
+                else {
+                    continue;
+                };
+                let twist = |r: &super::Region| {
+                    let [kx, ky] = r.curvature_per_mm;
+                    Vector3::new(-ky, kx, 0.0)
+                };
+                let (mut v, mut w) = (Vector3::z(), twist(&regs[j]));
+                for i in 0..n {
+                    rhs[i][k] -= grad_density[j][i];
+                }
+                if let Some(after) = regs.get(j + 1) {
+                    v -= Vector3::z();
+                    w -= twist(after);
+                    for i in 0..n {
+                        rhs[i][k] += grad_density[j + 1][i];
+                    }
+                }
+                let g = &prefix[j + 1];
+                let (v, w) = (g.rotation * v, g.rotation * w);
+                dv_dbeta[k] += v + w.cross(&(tip - g.translation.vector));
+                dw_dbeta[k] += w;
             }
-            rhs[k][n + k] = self.tubes[k].transmission_stiffness;
+            rhs[k][n + k] = t.transmission_stiffness;
         }
         let dtheta = lu_solve(&eq.hessian, n, &rhs, 2 * n).ok_or(KinError::SingularEquilibrium)?;
 

@@ -104,6 +104,38 @@ macro_rules! min_eig_of {
     }};
 }
 
+/// Smallest eigenvalue of a symmetric 3 x 3 block: the trigonometric solution of the
+/// characteristic cubic, polished by Newton steps on `det(A - lambda I)`.
+fn min_eigenvalue_3(h: &Mat) -> f64 {
+    let (a, b, c) = (h[0][0], h[1][1], h[2][2]);
+    let (d, e, f) = (h[0][1], h[0][2], h[1][2]);
+    let off = d * d + e * e + f * f;
+    let q = (a + b + c) / 3.0;
+    let p2 = (a - q).powi(2) + (b - q).powi(2) + (c - q).powi(2) + 2.0 * off;
+    if p2 <= 0.0 {
+        return q;
+    }
+    let p = (p2 / 6.0).sqrt();
+    let (ba, bb, bc) = ((a - q) / p, (b - q) / p, (c - q) / p);
+    let (bd, be, bf) = (d / p, e / p, f / p);
+    let det_b = ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be) + be * (bd * bf - bb * be);
+    let phi = (0.5 * det_b).clamp(-1.0, 1.0).acos() / 3.0;
+    let mut lambda = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    for _ in 0..2 {
+        let (x, y, z) = (a - lambda, b - lambda, c - lambda);
+        let det = x * (y * z - f * f) - d * (d * z - f * e) + e * (d * f - y * e);
+        // d/dlambda det(A - lambda I) = -(sum of the principal 2x2 minors).
+        let slope = -((y * z - f * f) + (x * z - e * e) + (x * y - d * d));
+        if slope.abs() > 1e-300 {
+            let next = lambda - det / slope;
+            if (next - lambda).abs() < 1e-6 * p {
+                lambda = next;
+            }
+        }
+    }
+    lambda
+}
+
 /// Smallest eigenvalue of the symmetric leading n x n block.
 pub(crate) fn min_eigenvalue(h: &Mat, n: usize) -> f64 {
     match n {
@@ -115,7 +147,7 @@ pub(crate) fn min_eigenvalue(h: &Mat, n: usize) -> f64 {
             let r = (0.25 * (a - c) * (a - c) + b * b).sqrt();
             mean - r
         }
-        3 => min_eig_of!(h, 3),
+        3 => min_eigenvalue_3(h),
         4 => min_eig_of!(h, 4),
         5 => min_eig_of!(h, 5),
         _ => min_eig_of!(h, 6),
@@ -148,6 +180,38 @@ mod tests {
         let mut neg = a;
         neg[0][0] = -5.0;
         assert!(cholesky_solve(&neg, n, &b).is_none());
+    }
+
+    #[test]
+    fn closed_form_3x3_matches_the_symmetric_eigen_solver() {
+        let mut state = 7u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for k in 0..500 {
+            let mut a = [[0.0; MAX_TUBES]; MAX_TUBES];
+            for i in 0..3 {
+                for j in 0..=i {
+                    let v = 20.0 * next();
+                    a[i][j] = v;
+                    a[j][i] = v;
+                }
+            }
+            if k % 5 == 0 {
+                a[0][1] = 0.0; // near-degenerate cases too
+                a[1][0] = 0.0;
+                a[1][1] = a[0][0];
+            }
+            let reference = min_eig_of!(a, 3);
+            let fast = min_eigenvalue_3(&a);
+            assert!(
+                (reference - fast).abs() < 1e-9 * (1.0 + reference.abs()),
+                "{reference} vs {fast}"
+            );
+        }
     }
 
     #[test]

@@ -1,0 +1,68 @@
+//! Criterion benches of the control loop's kinematics on the three-tube bench model:
+//! forward kinematics (equilibrium + tip pose), the Jacobian, warm IK (target 0.1 mm away) and
+//! cold IK (from the home configuration, and from the seed table).
+
+use std::hint::black_box;
+
+use cannula::config::Config;
+use cannula::kinematics::{IkOptions, IkTarget, Joints, Model};
+use criterion::{criterion_group, criterion_main, Criterion};
+
+fn model() -> Model {
+    let (c, _) = Config::load(concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml")).unwrap();
+    Model::from_config(&c).unwrap()
+}
+
+fn bench(c: &mut Criterion) {
+    let m = model();
+    let q = Joints::new(&[-150.0, -110.0, -70.0], &[0.3, 1.9, -0.7]).unwrap();
+    let sol = m.forward(&q, None).unwrap();
+    let opts = IkOptions::default();
+
+    c.bench_function("fk_warm", |b| {
+        b.iter(|| m.forward(black_box(&q), Some(sol.theta())).unwrap())
+    });
+    c.bench_function("fk_cold", |b| {
+        b.iter(|| m.forward(black_box(&q), None).unwrap())
+    });
+    c.bench_function("jacobian", |b| {
+        b.iter(|| m.jacobian(black_box(&q), &sol).unwrap())
+    });
+
+    let mut near = IkTarget::from_solution(&sol, false, false);
+    near.position_mm.x += 0.1;
+    c.bench_function("ik_warm_position_0.1mm", |b| {
+        b.iter(|| {
+            m.inverse(black_box(&near), &q, Some(sol.theta()), &opts)
+                .unwrap()
+        })
+    });
+    let mut near_dir = IkTarget::from_solution(&sol, true, false);
+    near_dir.position_mm.x += 0.1;
+    c.bench_function("ik_warm_position_direction_0.1mm", |b| {
+        b.iter(|| {
+            m.inverse(black_box(&near_dir), &q, Some(sol.theta()), &opts)
+                .unwrap()
+        })
+    });
+
+    let target = IkTarget::from_solution(&sol, false, false);
+    let home = m.home();
+    c.bench_function("ik_cold_from_home", |b| {
+        b.iter(|| m.inverse(black_box(&target), &home, None, &opts).unwrap())
+    });
+    let seeds = m.seed_table(4096);
+    c.bench_function("ik_cold_seeded", |b| {
+        b.iter(|| m.inverse_cold(black_box(&target), &seeds, &opts).unwrap())
+    });
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default()
+        .sample_size(50)
+        .warm_up_time(std::time::Duration::from_millis(500))
+        .measurement_time(std::time::Duration::from_secs(2));
+    targets = bench
+}
+criterion_main!(benches);
