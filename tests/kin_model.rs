@@ -250,6 +250,7 @@ fn seed_rotation_lags_and_straightens() {
         assert!(sol.stable);
         last_kappa = kappa;
     }
+    assert!(m.design_check().pairs[0].snap_free);
     // Aligned: eq. 6; anti-aligned: the difference of moments.
     let (ew, et) = (
         m.tubes()[0].bending_stiffness,
@@ -293,6 +294,9 @@ fn stability_margin_changes_sign_at_the_two_tube_threshold() {
             "Ls {ls} (critical {ls_crit}): margin {}",
             sol.stability_margin
         );
+        // The design check's screening agrees with the runtime margin for a lone pair.
+        let pair = &m.design_check().pairs[0];
+        assert_eq!(pair.snap_free, expect_stable, "{pair:?}");
     }
 }
 

@@ -368,6 +368,19 @@ pub fn write_check_table(check: &DesignCheck, out: &mut impl Write) -> std::io::
             if t.ok { "ok" } else { "FAIL" }
         )?;
     }
+    for p in &check.pairs {
+        writeln!(
+            out,
+            "stability {:<10} / {:<10} overlap {:>6.1} mm  GJ_eff {:>9.3} vs bending {:>9.3} N mm/rad  ratio {:>6.3}  {}",
+            check.tubes[p.inner].name,
+            check.tubes[p.outer].name,
+            p.overlap_mm,
+            p.torsional_stiffness,
+            p.bending_coupling,
+            p.ratio,
+            if p.snap_free { "snap-free" } else { "may snap near 180 deg (warning)" }
+        )?;
+    }
     writeln!(
         out,
         "curvatures in 1/mm; eq. 3 margin of the pre-curvature and of Section III-C's worst case \

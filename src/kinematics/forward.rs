@@ -111,6 +111,19 @@ impl Model {
         Ok(self.solution_from(eq))
     }
 
+    /// Forward kinematics of joints that are only checked for shape and finiteness, not for
+    /// the limits: for measured joints, which noise or a fault can put slightly outside them
+    /// (the safety layer then sees the limit breach from `check_joints` separately).
+    pub fn forward_unchecked(
+        &self,
+        q: &Joints,
+        warm: Option<&[f64]>,
+    ) -> Result<ForwardSolution, KinError> {
+        self.check_shape(q)?;
+        let eq = self.equilibrium_in(self.regions(q), &q.alpha_rad, warm)?;
+        Ok(self.solution_from(eq))
+    }
+
     pub(crate) fn solution_from(&self, eq: Equilibrium) -> ForwardSolution {
         let tip = self.tip_pose(&eq.regions, eq.theta_rad[0]);
         let stability_margin = min_eigenvalue(&eq.hessian, self.n);

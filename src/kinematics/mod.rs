@@ -30,7 +30,7 @@ pub use ik::{IkOptions, IkResult, IkTarget, SeedTable, TargetError};
 pub use jacobian::Jacobian;
 pub use joints::{Joints, LimitError};
 pub use regions::{Region, Regions};
-pub use safety::{DesignCheck, TubeDesign};
+pub use safety::{DesignCheck, PairStability, TubeDesign};
 pub use tubes::{Model, Tube};
 
 /// Most tubes a model can hold (fixed-capacity storage on the hot path).

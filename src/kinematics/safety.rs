@@ -43,10 +43,31 @@ pub struct TubeDesign {
     pub ok: bool,
 }
 
-/// The design check of every tube.
+/// Elastic stability of one pair of tubes anti-aligned over their longest possible curved
+/// overlap: snap-free while `GJ_eff > l EI_i EI_k kappa_i kappa_k / (EI_i + EI_k)`, with
+/// `GJ_eff` the series stiffness of the two transmissions (model.md). Other tubes are ignored,
+/// so this is a screening figure; the runtime margin is `ForwardSolution::stability_margin`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PairStability {
+    pub inner: usize,
+    pub outer: usize,
+    pub overlap_mm: f64,
+    /// `GJ_eff` (N mm / rad).
+    pub torsional_stiffness: f64,
+    /// `l EI_i EI_k kappa_i kappa_k / (EI_i + EI_k)` (N mm / rad).
+    pub bending_coupling: f64,
+    /// `torsional_stiffness / bending_coupling`: above 1, no snap at 180 degrees.
+    pub ratio: f64,
+    pub snap_free: bool,
+}
+
+/// The design check of every tube, and the pairwise stability screening (informational: a
+/// design may snap and still be used within a restricted rotation range).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DesignCheck {
     pub tubes: Vec<TubeDesign>,
+    pub pairs: Vec<PairStability>,
+    /// Every tube passes eqs. 2-3 and Section III-C.
     pub ok: bool,
 }
 
@@ -109,7 +130,34 @@ impl Model {
             });
         }
         let ok = tubes.iter().all(|t| t.ok);
-        DesignCheck { tubes, ok }
+        let mut pairs = Vec::new();
+        for i in 0..n {
+            for k in i + 1..n {
+                let (a, b) = (&self.tubes[i], &self.tubes[k]);
+                if a.precurvature_per_mm == 0.0 || b.precurvature_per_mm == 0.0 {
+                    continue;
+                }
+                let overlap = a.curved_length_mm.min(b.curved_length_mm);
+                let (ka, kb) = (a.transmission_stiffness, b.transmission_stiffness);
+                let torsion = ka * kb / (ka + kb);
+                let bending = overlap
+                    * a.bending_stiffness
+                    * b.bending_stiffness
+                    * a.precurvature_per_mm
+                    * b.precurvature_per_mm
+                    / (a.bending_stiffness + b.bending_stiffness);
+                pairs.push(PairStability {
+                    inner: i,
+                    outer: k,
+                    overlap_mm: overlap,
+                    torsional_stiffness: torsion,
+                    bending_coupling: bending,
+                    ratio: torsion / bending,
+                    snap_free: torsion > bending,
+                });
+            }
+        }
+        DesignCheck { tubes, pairs, ok }
     }
 }
 
