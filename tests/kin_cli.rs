@@ -51,10 +51,14 @@ fn fk_answers_every_line_and_reports_errors_in_place() {
         "\n",
         r#"{"beta_mm":[-150,-110,-70],"alpha_rad":[0.3,1.9,-0.7],"backbone_step_mm":5}"#,
         "\n",
+        r#"{"beta_mm":[-150,-110,-70],"alpha_rad":[0,0,0],"backbone_step_mm":0}"#,
+        "\n",
     );
     let (ok, lines, all) = run(&["kin", "fk", "--config", DEFAULT], input);
     assert!(ok, "{all}");
-    assert_eq!(lines.len(), 6, "{all}");
+    assert_eq!(lines.len(), 7, "{all}");
+    let e = lines[6]["error"].as_str().unwrap();
+    assert!(e.contains("backbone_step_mm = 0"), "{e}");
     let first = &lines[0];
     let p = first["tip"]["position_mm"].as_array().unwrap();
     assert_eq!(p.len(), 3);

@@ -170,10 +170,11 @@ impl Model {
         step_mm: f64,
         out: &mut impl Extend<BackbonePoint>,
     ) -> Result<(), KinError> {
-        if !(step_mm.is_finite() && step_mm > 0.0) {
-            return Err(KinError::NonFinite {
+        if !(step_mm.is_finite() && step_mm >= 1e-3) {
+            return Err(KinError::InvalidArgument {
                 field: "backbone_step_mm",
-                index: 0,
+                value: step_mm,
+                rule: "must be a finite spacing of at least 0.001 mm",
             });
         }
         out.extend([BackbonePoint {

@@ -50,6 +50,12 @@ pub enum KinError {
     },
     #[error("{field}[{index}] is not a finite number")]
     NonFinite { field: &'static str, index: usize },
+    #[error("{field} = {value}: {rule}")]
+    InvalidArgument {
+        field: &'static str,
+        value: f64,
+        rule: &'static str,
+    },
     #[error(transparent)]
     Limit(#[from] LimitError),
     #[error(
