@@ -46,6 +46,15 @@ fn bench(c: &mut Criterion) {
         })
     });
 
+    let far = IkTarget::new([0.0, 0.0, 1000.0], None, None).unwrap();
+    let loop_opts = IkOptions::control_loop();
+    c.bench_function("ik_warm_unreachable_control_loop_cap", |b| {
+        b.iter(|| {
+            m.inverse(black_box(&far), &q, Some(sol.theta()), &loop_opts)
+                .unwrap()
+        })
+    });
+
     let target = IkTarget::from_solution(&sol, false, false);
     let home = m.home();
     c.bench_function("ik_cold_from_home", |b| {

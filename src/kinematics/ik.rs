@@ -117,6 +117,18 @@ impl Default for IkOptions {
     }
 }
 
+impl IkOptions {
+    /// Settings for the 2 ms control loop: a warm solve from the current joints rarely needs
+    /// more than 3 iterations; capping them bounds the worst case (an unreachable target) to a
+    /// few tens of microseconds. The result is the best feasible configuration found so far.
+    pub fn control_loop() -> IkOptions {
+        IkOptions {
+            max_iterations: 6,
+            ..IkOptions::default()
+        }
+    }
+}
+
 /// The outcome of an inverse kinematics solve. `joints` are always feasible and finite.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IkResult {
