@@ -1,0 +1,655 @@
+//! Inverse kinematics: damped least squares (Levenberg-Marquardt) on the model, with every
+//! iterate projected onto the feasible joint set, so no result breaks the telescoping
+//! constraints or the travel limits. Allocation-free.
+
+use nalgebra::Vector3;
+
+use super::forward::frame_from_direction_roll;
+use super::linalg::{cholesky_solve, lu_solve};
+use super::{ForwardSolution, Joints, KinError, Model, MAX_TUBES};
+
+const MAX_JOINTS: usize = 2 * MAX_TUBES;
+/// Travel (2 per tube) and telescoping (2 per pair) constraints.
+const MAX_CONSTRAINTS: usize = 4 * MAX_TUBES - 2;
+/// Joints plus at most one active constraint per extension.
+const KKT: usize = MAX_JOINTS + MAX_TUBES;
+
+/// What the tip should reach: a position, optionally a tangent direction, optionally also the
+/// roll about it (full pose; roll in the convention of [`super::forward::roll_of`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkTarget {
+    pub position_mm: Vector3<f64>,
+    /// Unit tangent; normalised by [`IkTarget::new`].
+    pub direction: Option<Vector3<f64>>,
+    pub roll_rad: Option<f64>,
+}
+
+/// Why a target is unusable.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum TargetError {
+    #[error("{field} is not finite")]
+    NonFinite { field: &'static str },
+    #[error("direction has zero length")]
+    ZeroDirection,
+    #[error("roll_rad needs a direction")]
+    RollWithoutDirection,
+}
+
+impl IkTarget {
+    /// A checked target; the direction is normalised.
+    pub fn new(
+        position_mm: [f64; 3],
+        direction: Option<[f64; 3]>,
+        roll_rad: Option<f64>,
+    ) -> Result<IkTarget, TargetError> {
+        if position_mm.iter().any(|v| !v.is_finite()) {
+            return Err(TargetError::NonFinite {
+                field: "position_mm",
+            });
+        }
+        let direction = match direction {
+            None => None,
+            Some(d) => {
+                if d.iter().any(|v| !v.is_finite()) {
+                    return Err(TargetError::NonFinite { field: "direction" });
+                }
+                let v = Vector3::from(d);
+                let norm = v.norm();
+                if norm < 1e-12 {
+                    return Err(TargetError::ZeroDirection);
+                }
+                Some(v / norm)
+            }
+        };
+        if let Some(r) = roll_rad {
+            if !r.is_finite() {
+                return Err(TargetError::NonFinite { field: "roll_rad" });
+            }
+            if direction.is_none() {
+                return Err(TargetError::RollWithoutDirection);
+            }
+        }
+        Ok(IkTarget {
+            position_mm: Vector3::from(position_mm),
+            direction,
+            roll_rad,
+        })
+    }
+
+    /// The position and tangent of a forward solution (roll too when `with_roll`).
+    pub fn from_solution(sol: &ForwardSolution, with_direction: bool, with_roll: bool) -> IkTarget {
+        IkTarget {
+            position_mm: sol.position(),
+            direction: with_direction.then(|| sol.direction()),
+            roll_rad: (with_direction && with_roll)
+                .then(|| super::forward::roll_of(&sol.tip.rotation)),
+        }
+    }
+}
+
+/// Solver settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkOptions {
+    pub max_iterations: u32,
+    /// Reachable when the position error is at most this...
+    pub position_tolerance_mm: f64,
+    /// ...and the direction (and roll) errors at most this.
+    pub angle_tolerance_rad: f64,
+    /// Weight of angular residuals against position residuals (mm per rad).
+    pub orientation_weight_mm_per_rad: f64,
+    /// Initial Levenberg-Marquardt damping, relative to the diagonal of J^T J.
+    pub initial_damping: f64,
+    /// Extra starts (spread rotations, mid-travel extensions) tried when a run ends unreachable.
+    pub restarts: u32,
+}
+
+impl Default for IkOptions {
+    fn default() -> Self {
+        IkOptions {
+            max_iterations: 60,
+            position_tolerance_mm: 1e-7,
+            angle_tolerance_rad: 1e-8,
+            orientation_weight_mm_per_rad: 20.0,
+            initial_damping: 1e-3,
+            restarts: 0,
+        }
+    }
+}
+
+impl IkOptions {
+    /// Settings for the 2 ms control loop: a warm solve from the current joints rarely needs
+    /// more than 3 iterations; capping them bounds the worst case (an unreachable target) to a
+    /// few tens of microseconds. The result is the best feasible configuration found so far.
+    pub fn control_loop() -> IkOptions {
+        IkOptions {
+            max_iterations: 6,
+            ..IkOptions::default()
+        }
+    }
+}
+
+/// The outcome of an inverse kinematics solve. `joints` are always feasible and finite.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkResult {
+    pub joints: Joints,
+    /// Forward solution at `joints` (its angles warm-start the next solve).
+    pub solution: ForwardSolution,
+    /// The solver stopped on its criteria (target reached or no further progress possible).
+    pub converged: bool,
+    /// The target was reached within the tolerances; otherwise `joints` is the closest found.
+    pub reachable: bool,
+    pub position_error_mm: f64,
+    pub direction_error_rad: f64,
+    pub roll_error_rad: f64,
+    pub iterations: u32,
+}
+
+/// Precomputed configurations spread over the joint space with their tip poses: the seeds of a
+/// cold inverse kinematics solve (built once, off the loop; searching it does not allocate).
+#[derive(Debug, Clone)]
+pub struct SeedTable {
+    entries: Vec<Seed>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Seed {
+    joints: Joints,
+    theta: [f64; MAX_TUBES],
+    position: Vector3<f64>,
+    direction: Vector3<f64>,
+}
+
+impl SeedTable {
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+}
+
+/// How many of the nearest seeds a cold solve tries.
+const COLD_SEEDS: usize = 16;
+
+/// The radical inverse of `k` in `base` (a Halton coordinate in [0, 1)).
+fn halton(mut k: usize, base: usize) -> f64 {
+    let (mut f, mut r) = (1.0, 0.0);
+    while k > 0 {
+        f /= base as f64;
+        r += f * (k % base) as f64;
+        k /= base;
+    }
+    r
+}
+
+/// Residual with up to six rows and its size.
+struct Residual {
+    r: [f64; 6],
+    m: usize,
+    position_error: f64,
+    direction_error: f64,
+    roll_error: f64,
+}
+
+impl Residual {
+    fn cost(&self) -> f64 {
+        0.5 * self.r[..self.m].iter().map(|v| v * v).sum::<f64>()
+    }
+}
+
+impl Model {
+    fn residual(&self, target: &IkTarget, tip: &nalgebra::Isometry3<f64>, w: f64) -> Residual {
+        let dp = tip.translation.vector - target.position_mm;
+        let mut res = Residual {
+            r: [dp.x, dp.y, dp.z, 0.0, 0.0, 0.0],
+            m: 3,
+            position_error: dp.norm(),
+            direction_error: 0.0,
+            roll_error: 0.0,
+        };
+        if let Some(dir) = target.direction {
+            let z = tip.rotation * Vector3::z();
+            res.direction_error = z.cross(&dir).norm().atan2(z.dot(&dir));
+            let e = match target.roll_rad {
+                None => z - dir,
+                Some(roll) => {
+                    let want = frame_from_direction_roll(&dir, roll);
+                    let err = tip.rotation * want.inverse();
+                    let rel = want.inverse() * tip.rotation;
+                    let x = rel * Vector3::x();
+                    res.roll_error = x.y.atan2(x.x).abs();
+                    err.scaled_axis()
+                }
+            };
+            res.r[3..6].copy_from_slice(&[w * e.x, w * e.y, w * e.z]);
+            res.m = 6;
+        }
+        res
+    }
+
+    /// Equilibrium and tip pose without the strain and stability extras (the LM inner loop).
+    fn pose_only(
+        &self,
+        q: &Joints,
+        warm: &[f64],
+    ) -> Result<(super::Equilibrium, nalgebra::Isometry3<f64>), KinError> {
+        let eq = self.equilibrium_in(self.regions(q), &q.alpha_rad, Some(warm))?;
+        let tip = self.tip_pose(&eq.regions, eq.theta_rad[0]);
+        Ok((eq, tip))
+    }
+
+    /// Samples `samples` configurations over the feasible set (a Halton sequence in the unit
+    /// coordinates of [`Model::joints_from_unit`], rotations over a full turn) for cold solves.
+    pub fn seed_table(&self, samples: usize) -> SeedTable {
+        const PRIMES: [usize; 2 * MAX_TUBES] = [2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37];
+        let n = self.n;
+        let mut entries = Vec::with_capacity(samples);
+        for k in 1..=samples {
+            let mut u = [0.0; MAX_TUBES];
+            let mut a = [0.0; MAX_TUBES];
+            for i in 0..n {
+                u[i] = halton(k, PRIMES[i]);
+                a[i] = std::f64::consts::TAU * (halton(k, PRIMES[n + i]) - 0.5);
+            }
+            let q = self.joints_from_unit(&u[..n], &a[..n]);
+            if let Ok(sol) = self.forward(&q, None) {
+                entries.push(Seed {
+                    joints: q,
+                    theta: sol.equilibrium.theta_rad,
+                    position: sol.position(),
+                    direction: sol.direction(),
+                });
+            }
+        }
+        SeedTable { entries }
+    }
+
+    /// A cold solve: the LM run from the seeds nearest the target (in tip position and
+    /// direction), best result kept; stops at the first that reaches the target.
+    pub fn inverse_cold(
+        &self,
+        target: &IkTarget,
+        seeds: &SeedTable,
+        options: &IkOptions,
+    ) -> Result<IkResult, KinError> {
+        let w2 = options.orientation_weight_mm_per_rad.powi(2);
+        let mut best_idx = [usize::MAX; COLD_SEEDS];
+        let mut best_cost = [f64::INFINITY; COLD_SEEDS];
+        for (k, s) in seeds.entries.iter().enumerate() {
+            let mut c = (s.position - target.position_mm).norm_squared();
+            if let Some(d) = target.direction {
+                c += w2 * (s.direction - d).norm_squared();
+            }
+            if c < best_cost[COLD_SEEDS - 1] {
+                let mut j = COLD_SEEDS - 1;
+                while j > 0 && best_cost[j - 1] > c {
+                    best_cost[j] = best_cost[j - 1];
+                    best_idx[j] = best_idx[j - 1];
+                    j -= 1;
+                }
+                best_cost[j] = c;
+                best_idx[j] = k;
+            }
+        }
+        let single = IkOptions {
+            restarts: 0,
+            ..*options
+        };
+        let mut best: Option<IkResult> = None;
+        let mut iterations = 0;
+        for &k in best_idx.iter().filter(|&&k| k != usize::MAX) {
+            let s = &seeds.entries[k];
+            let r = self.inverse_once(target, &s.joints, Some(&s.theta[..self.n]), &single)?;
+            iterations += r.iterations;
+            let better = match &best {
+                None => true,
+                Some(b) => {
+                    r.position_error_mm + r.direction_error_rad
+                        < b.position_error_mm + b.direction_error_rad
+                }
+            };
+            if better {
+                best = Some(r);
+            }
+            if r.reachable {
+                break;
+            }
+        }
+        let home = self.home();
+        let mut result = match best {
+            Some(b) => b,
+            None => self.inverse(target, &home, None, options)?,
+        };
+        if !result.reachable && options.restarts > 0 {
+            let r = self.inverse(target, &home, None, options)?;
+            iterations += r.iterations;
+            if r.reachable || r.position_error_mm < result.position_error_mm {
+                result = r;
+            }
+        }
+        result.iterations = iterations.max(result.iterations);
+        Ok(result)
+    }
+
+    /// Solves for joints reaching `target`, starting from `initial` (projected onto the feasible
+    /// set first) and warm-starting the equilibrium from `warm_theta` when given.
+    pub fn inverse(
+        &self,
+        target: &IkTarget,
+        initial: &Joints,
+        warm_theta: Option<&[f64]>,
+        options: &IkOptions,
+    ) -> Result<IkResult, KinError> {
+        self.check_shape(initial)?;
+        let mut best = self.inverse_once(target, initial, warm_theta, options)?;
+        let mut attempt = 0;
+        while !best.reachable && attempt < options.restarts {
+            attempt += 1;
+            let start = self.restart_seed(initial, attempt, options.restarts);
+            if let Ok(r) = self.inverse_once(target, &start, None, options) {
+                let better = r.reachable
+                    || r.position_error_mm + r.direction_error_rad
+                        < best.position_error_mm + best.direction_error_rad;
+                let iterations = best.iterations + r.iterations;
+                if better {
+                    best = r;
+                }
+                best.iterations = iterations;
+            }
+        }
+        Ok(best)
+    }
+
+    /// A deterministic spread of starting points: rotations fanned out, extensions mid-travel.
+    fn restart_seed(&self, initial: &Joints, attempt: u32, total: u32) -> Joints {
+        let mut q = *initial;
+        let frac = attempt as f64 / (total + 1) as f64;
+        for i in 0..self.n {
+            let t = &self.tubes[i];
+            let golden = 0.618_033_988_749_895 * (i as f64 + 1.0);
+            q.alpha_rad[i] = initial.alpha_rad[i]
+                + std::f64::consts::TAU * ((frac + golden * attempt as f64) % 1.0);
+            let mid = 0.5 * (t.feasible_min_mm + t.feasible_max_mm);
+            q.beta_mm[i] = mid + (frac - 0.5) * 0.5 * (t.feasible_max_mm - t.feasible_min_mm);
+        }
+        self.clamp_to_feasible(&mut q);
+        q
+    }
+
+    fn inverse_once(
+        &self,
+        target: &IkTarget,
+        initial: &Joints,
+        warm_theta: Option<&[f64]>,
+        options: &IkOptions,
+    ) -> Result<IkResult, KinError> {
+        let n = self.n;
+        let nj = 2 * n;
+        let w = options.orientation_weight_mm_per_rad;
+        let mut q = *initial;
+        self.clamp_to_feasible(&mut q);
+        let start_theta: &[f64] = match warm_theta {
+            Some(t) => t,
+            None => &q.alpha_rad[..n],
+        };
+        let (mut eq, mut tip) = self.pose_only(&q, start_theta)?;
+        let mut res = self.residual(target, &tip, w);
+        let mut cost = res.cost();
+        let mut lambda = options.initial_damping;
+        let mut iterations = 0;
+        let mut jr = [[0.0; MAX_JOINTS]; 6];
+        let mut a = [[0.0; MAX_JOINTS]; MAX_JOINTS];
+        let mut need_jacobian = true;
+        let mut converged = false;
+        let reached = |r: &Residual| {
+            r.position_error <= options.position_tolerance_mm
+                && r.direction_error <= options.angle_tolerance_rad
+                && r.roll_error <= options.angle_tolerance_rad
+        };
+        while iterations < options.max_iterations {
+            if reached(&res) {
+                converged = true;
+                break;
+            }
+            iterations += 1;
+            // The Jacobian is refreshed only when the last step converged slowly: near the
+            // target the previous one is accurate enough and costs 5x an evaluation.
+            let fresh = need_jacobian;
+            if need_jacobian {
+                let sol = self.solution_light(eq, tip);
+                let jac = match self.jacobian(&q, &sol) {
+                    Ok(j) => j,
+                    Err(_) => break,
+                };
+                // Residual Jacobian rows (m x 2n).
+                let z = tip.rotation * Vector3::z();
+                for c in 0..nj {
+                    let v = jac.linear.column(c);
+                    let om = Vector3::new(
+                        jac.angular[(0, c)],
+                        jac.angular[(1, c)],
+                        jac.angular[(2, c)],
+                    );
+                    jr[0][c] = v[0];
+                    jr[1][c] = v[1];
+                    jr[2][c] = v[2];
+                    if res.m == 6 {
+                        let d = if target.roll_rad.is_some() {
+                            om
+                        } else {
+                            om.cross(&z)
+                        };
+                        jr[3][c] = w * d.x;
+                        jr[4][c] = w * d.y;
+                        jr[5][c] = w * d.z;
+                    }
+                }
+                for i in 0..nj {
+                    for k in i..nj {
+                        let s: f64 = (0..res.m).map(|r| jr[r][i] * jr[r][k]).sum();
+                        a[i][k] = s;
+                        a[k][i] = s;
+                    }
+                }
+                need_jacobian = false;
+            }
+            let mut g = [0.0; MAX_JOINTS];
+            for i in 0..nj {
+                g[i] = (0..res.m).map(|r| jr[r][i] * res.r[r]).sum();
+            }
+            let gmax = g[..nj].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if gmax < 1e-15 {
+                if !fresh {
+                    need_jacobian = true;
+                    continue;
+                }
+                converged = true; // stationary: a local minimum of the residual
+                break;
+            }
+            let mut accepted = false;
+            let mut stalled = false;
+            for _ in 0..12 {
+                let mut damped = a;
+                for (i, row) in damped.iter_mut().enumerate().take(nj) {
+                    row[i] += lambda * (a[i][i] + 1e-6);
+                }
+                let Some(dq) = self.constrained_step(&damped, &g, &q) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                if dq[..nj].iter().any(|v| !v.is_finite()) {
+                    lambda *= 10.0;
+                    continue;
+                }
+                let mut trial = q;
+                for i in 0..n {
+                    trial.beta_mm[i] += dq[i];
+                    trial.alpha_rad[i] += dq[n + i];
+                }
+                self.clamp_to_feasible(&mut trial);
+                let moved = (0..n)
+                    .map(|i| {
+                        (trial.beta_mm[i] - q.beta_mm[i])
+                            .abs()
+                            .max((trial.alpha_rad[i] - q.alpha_rad[i]).abs())
+                    })
+                    .fold(0.0, f64::max);
+                if moved < 1e-14 {
+                    stalled = true;
+                    break;
+                }
+                if let Ok((teq, ttip)) = self.pose_only(&trial, &eq.theta_rad[..n]) {
+                    let tres = self.residual(target, &ttip, w);
+                    let tcost = tres.cost();
+                    if tcost < cost {
+                        need_jacobian = tcost > 1e-4 * cost;
+                        q = trial;
+                        eq = teq;
+                        tip = ttip;
+                        res = tres;
+                        cost = tcost;
+                        lambda = (lambda * 0.1).max(1e-12);
+                        accepted = true;
+                        break;
+                    }
+                }
+                lambda *= 10.0;
+            }
+            if !accepted && !fresh {
+                need_jacobian = true;
+                lambda = options.initial_damping;
+                continue;
+            }
+            if !accepted {
+                // No descent even with heavy damping: a local minimum (or a bound) stops us.
+                converged = stalled || lambda > 1e6;
+                break;
+            }
+        }
+        let reachable = reached(&res);
+        let solution = self.solution_from(eq);
+        Ok(IkResult {
+            joints: q,
+            solution,
+            converged: converged || reachable,
+            reachable,
+            position_error_mm: res.position_error,
+            direction_error_rad: res.direction_error,
+            roll_error_rad: res.roll_error,
+            iterations,
+        })
+    }
+
+    /// The joint constraints as rows `c . beta <= b`: travel bounds, base order, tip order.
+    fn constraints(
+        &self,
+    ) -> (
+        [[f64; MAX_TUBES]; MAX_CONSTRAINTS],
+        [f64; MAX_CONSTRAINTS],
+        usize,
+    ) {
+        let mut c = [[0.0; MAX_TUBES]; MAX_CONSTRAINTS];
+        let mut b = [0.0; MAX_CONSTRAINTS];
+        let mut m = 0;
+        for i in 0..self.n {
+            let t = &self.tubes[i];
+            c[m][i] = 1.0;
+            b[m] = t.extension_max_mm;
+            m += 1;
+            c[m][i] = -1.0;
+            b[m] = -t.extension_min_mm;
+            m += 1;
+            if i + 1 < self.n {
+                // beta_i - beta_i+1 <= 0 and beta_i+1 - beta_i <= L_i - L_i+1.
+                c[m][i] = 1.0;
+                c[m][i + 1] = -1.0;
+                m += 1;
+                c[m][i] = -1.0;
+                c[m][i + 1] = 1.0;
+                b[m] = t.length_mm() - self.tubes[i + 1].length_mm();
+                m += 1;
+            }
+        }
+        (c, b, m)
+    }
+
+    /// The damped Gauss-Newton step `M dq = -g` with the constraints active at `q` that the
+    /// step would break held as equalities (an active set, via the KKT system), so that steps
+    /// slide along the bounds instead of being cut by the projection.
+    fn constrained_step(
+        &self,
+        damped: &[[f64; MAX_JOINTS]; MAX_JOINTS],
+        g: &[f64; MAX_JOINTS],
+        q: &Joints,
+    ) -> Option<[f64; MAX_JOINTS]> {
+        let n = self.n;
+        let nj = 2 * n;
+        let (c, b, m) = self.constraints();
+        let mut active = [0usize; MAX_TUBES];
+        let mut na = 0;
+        let mut rhs = [0.0; MAX_JOINTS];
+        for i in 0..nj {
+            rhs[i] = -g[i];
+        }
+        let mut dq = cholesky_solve(damped, nj, &rhs)?;
+        while na < n {
+            // The most violated constraint among those at their bound.
+            let mut worst = None;
+            let mut worst_rate = 1e-12;
+            for k in 0..m {
+                let slack = b[k] - (0..n).map(|i| c[k][i] * q.beta_mm[i]).sum::<f64>();
+                if slack > 1e-7 || active[..na].contains(&k) {
+                    continue;
+                }
+                let rate: f64 = (0..n).map(|i| c[k][i] * dq[i]).sum();
+                if rate > worst_rate {
+                    worst_rate = rate;
+                    worst = Some(k);
+                }
+            }
+            let Some(k) = worst else { break };
+            active[na] = k;
+            na += 1;
+            let size = nj + na;
+            let mut kkt = [[0.0; KKT]; KKT];
+            let mut r = [[0.0; 1]; KKT];
+            for i in 0..nj {
+                kkt[i][..nj].copy_from_slice(&damped[i][..nj]);
+                r[i][0] = -g[i];
+            }
+            for (row, &k) in active[..na].iter().enumerate() {
+                for i in 0..n {
+                    kkt[nj + row][i] = c[k][i];
+                    kkt[i][nj + row] = c[k][i];
+                }
+            }
+            match lu_solve(&kkt, size, &r, 1) {
+                Some(x) => {
+                    for i in 0..nj {
+                        dq[i] = x[i][0];
+                    }
+                }
+                None => break, // dependent constraints: keep the last step
+            }
+        }
+        Some(dq)
+    }
+
+    /// A forward solution without the eigenvalue and strain work (for the Jacobian inside LM).
+    fn solution_light(
+        &self,
+        eq: super::Equilibrium,
+        tip: nalgebra::Isometry3<f64>,
+    ) -> ForwardSolution {
+        ForwardSolution {
+            tip,
+            equilibrium: eq,
+            stability_margin: f64::NAN,
+            stable: false,
+            max_strain: [0.0; MAX_TUBES],
+            strain_ok: false,
+        }
+    }
+}
