@@ -111,6 +111,19 @@ impl Model {
         Ok(self.solution_from(eq))
     }
 
+    /// Forward kinematics of joints that are only checked for shape and finiteness, not for
+    /// the limits: for measured joints, which noise or a fault can put slightly outside them
+    /// (the safety layer then sees the limit breach from `check_joints` separately).
+    pub fn forward_unchecked(
+        &self,
+        q: &Joints,
+        warm: Option<&[f64]>,
+    ) -> Result<ForwardSolution, KinError> {
+        self.check_shape(q)?;
+        let eq = self.equilibrium_in(self.regions(q), &q.alpha_rad, warm)?;
+        Ok(self.solution_from(eq))
+    }
+
     pub(crate) fn solution_from(&self, eq: Equilibrium) -> ForwardSolution {
         let tip = self.tip_pose(&eq.regions, eq.theta_rad[0]);
         let stability_margin = min_eigenvalue(&eq.hessian, self.n);
@@ -129,13 +142,17 @@ impl Model {
     /// Bending strain of each tube, `(OD/2) |k_j - kappa_ij u(theta_i)|`, maximised over regions.
     pub fn max_strain(&self, eq: &Equilibrium) -> [f64; MAX_TUBES] {
         let mut out = [0.0f64; MAX_TUBES];
+        let mut sc = [(0.0, 0.0); MAX_TUBES];
+        for i in 0..self.n {
+            sc[i] = eq.theta_rad[i].sin_cos();
+        }
         for r in eq.regions.as_slice() {
             for (i, m) in out.iter_mut().enumerate().take(self.n) {
                 if !r.has_tube(i) {
                     continue;
                 }
                 let k = r.precurvature_per_mm[i];
-                let (s, c) = eq.theta_rad[i].sin_cos();
+                let (s, c) = sc[i];
                 let dx = r.curvature_per_mm[0] - k * c;
                 let dy = r.curvature_per_mm[1] - k * s;
                 let strain = 0.5 * self.tubes[i].outer_diameter_mm * (dx * dx + dy * dy).sqrt();
@@ -153,10 +170,11 @@ impl Model {
         step_mm: f64,
         out: &mut impl Extend<BackbonePoint>,
     ) -> Result<(), KinError> {
-        if !(step_mm.is_finite() && step_mm > 0.0) {
-            return Err(KinError::NonFinite {
+        if !(step_mm.is_finite() && step_mm >= 1e-3) {
+            return Err(KinError::InvalidArgument {
                 field: "backbone_step_mm",
-                index: 0,
+                value: step_mm,
+                rule: "must be a finite spacing of at least 0.001 mm",
             });
         }
         out.extend([BackbonePoint {

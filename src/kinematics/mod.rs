@@ -30,7 +30,7 @@ pub use ik::{IkOptions, IkResult, IkTarget, SeedTable, TargetError};
 pub use jacobian::Jacobian;
 pub use joints::{Joints, LimitError};
 pub use regions::{Region, Regions};
-pub use safety::{DesignCheck, TubeDesign};
+pub use safety::{DesignCheck, PairStability, TubeDesign};
 pub use tubes::{Model, Tube};
 
 /// Most tubes a model can hold (fixed-capacity storage on the hot path).
@@ -50,6 +50,12 @@ pub enum KinError {
     },
     #[error("{field}[{index}] is not a finite number")]
     NonFinite { field: &'static str, index: usize },
+    #[error("{field} = {value}: {rule}")]
+    InvalidArgument {
+        field: &'static str,
+        value: f64,
+        rule: &'static str,
+    },
     #[error(transparent)]
     Limit(#[from] LimitError),
     #[error(
