@@ -25,6 +25,27 @@ pub struct Config {
     /// Solver settings of the kinematic model.
     #[serde(default)]
     pub model: ModelConfig,
+    /// The CAN bus of the drives.
+    #[serde(default)]
+    pub bus: crate::control::config::BusConfig,
+    /// The motor stages: one linear (extension) and one rotary (rotation) axis per tube.
+    #[serde(default)]
+    pub axes: Vec<crate::cia402::AxisConfig>,
+    /// The control loop and its motions.
+    #[serde(default)]
+    pub control: crate::control::config::ControlConfig,
+    /// The margins of the safe set.
+    #[serde(default)]
+    pub safety: crate::control::safety::SafetyConfig,
+    /// The operator interface.
+    #[serde(default)]
+    pub server: crate::server::ServerConfig,
+    /// MCAP recording of every run.
+    #[serde(default)]
+    pub recording: crate::control::config::RecordingConfig,
+    /// The simulated drives (`cannula run --sim`, `cannula sim`).
+    #[serde(default)]
+    pub sim: crate::sim::config::SimSettings,
 }
 
 /// One pre-curved tube (or solid wire, `inner_diameter_mm = 0`) and its extension stage limits.
@@ -145,8 +166,107 @@ impl Config {
     pub fn validate(&self) -> Result<Vec<Warning>, ConfigError> {
         let mut warnings = validate_tubes(&self.tubes)?;
         warnings.extend(validate_model(&self.model)?);
+        let section = |r: Result<(), String>| {
+            r.map_err(|rule| {
+                // The section validators start their message with the key: keep it once.
+                let key = rule.split_whitespace().next().unwrap_or("").to_owned();
+                let rest = rule[key.len()..].trim_start().to_owned();
+                invalid(key, rest)
+            })
+        };
+        section(self.bus.validate())?;
+        section(self.control.validate(self.tubes.len()))?;
+        section(self.safety.validate())?;
+        validate_axes(&self.axes, self.tubes.len())?;
+        if let Err(e) = self.server.validate() {
+            return Err(invalid("server".into(), e.to_string()));
+        }
         Ok(warnings)
     }
+
+    /// The stages in loop order (extensions of tubes 1..n, then rotations of tubes 1..n);
+    /// `None` when the file has no `[[axes]]` (the kinematics alone needs none).
+    pub fn axes_in_loop_order(&self) -> Option<Vec<crate::cia402::AxisConfig>> {
+        use crate::cia402::AxisKind;
+        if self.axes.is_empty() {
+            return None;
+        }
+        let n = self.tubes.len();
+        let mut out = Vec::with_capacity(2 * n);
+        for kind in [AxisKind::Linear, AxisKind::Rotary] {
+            for tube in 1..=n {
+                let axis = self
+                    .axes
+                    .iter()
+                    .find(|a| a.kind == kind && a.tube == Some(tube as u8))?;
+                out.push(axis.clone());
+            }
+        }
+        Some(out)
+    }
+}
+
+/// The rules of `[[axes]]`: when present, each tube has exactly one linear and one rotary stage,
+/// each stage names its tube, and node ids are unique.
+pub fn validate_axes(
+    axes: &[crate::cia402::AxisConfig],
+    tube_count: usize,
+) -> Result<(), ConfigError> {
+    use crate::cia402::AxisKind;
+    if axes.is_empty() {
+        return Ok(());
+    }
+    for (i, a) in axes.iter().enumerate() {
+        let Some(tube) = a.tube else {
+            return Err(invalid(
+                format!("axes[{i}].tube"),
+                format!(
+                    "stage `{}` must name the tube it drives (1 = innermost)",
+                    a.name
+                ),
+            ));
+        };
+        if tube == 0 || tube as usize > tube_count {
+            return Err(invalid(
+                format!("axes[{i}].tube"),
+                format!("must be between 1 and {tube_count}, got {tube}"),
+            ));
+        }
+        if let Some(j) = axes[..i].iter().position(|b| b.node_id == a.node_id) {
+            return Err(invalid(
+                format!("axes[{i}].node_id"),
+                format!("node {} is already used by axes[{j}]", a.node_id),
+            ));
+        }
+        if let Some(j) = axes[..i]
+            .iter()
+            .position(|b| b.tube == a.tube && b.kind == a.kind)
+        {
+            let what = match a.kind {
+                AxisKind::Linear => "linear (extension)",
+                AxisKind::Rotary => "rotary (rotation)",
+            };
+            return Err(invalid(
+                format!("axes[{i}].tube"),
+                format!("tube {tube} already has a {what} stage in axes[{j}]"),
+            ));
+        }
+    }
+    for tube in 1..=tube_count as u8 {
+        for kind in [AxisKind::Linear, AxisKind::Rotary] {
+            if !axes.iter().any(|a| a.tube == Some(tube) && a.kind == kind) {
+                let what = match kind {
+                    AxisKind::Linear => "linear (extension)",
+                    AxisKind::Rotary => "rotary (rotation)",
+                };
+                return Err(invalid(
+                    "axes".into(),
+                    format!("tube {tube} has no {what} stage"),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Unknown keys in `[[tubes]]` and `[model]` get a hint about units before serde sees them.

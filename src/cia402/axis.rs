@@ -108,6 +108,9 @@ pub enum AxisError {
 #[serde(try_from = "RawAxisConfig", into = "RawAxisConfig")]
 pub struct AxisConfig {
     pub name: String,
+    /// The tube (1 = innermost) whose extension (linear) or rotation (rotary) this stage drives;
+    /// the controller requires it, the simulator does not.
+    pub tube: Option<u8>,
     pub node_id: u8,
     pub kind: AxisKind,
     /// Counts per mm (linear) or per rad (rotary; `counts_per_rev / 2π`).
@@ -127,6 +130,8 @@ pub struct AxisConfig {
 pub struct RawAxisConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tube: Option<u8>,
     pub node_id: u8,
     pub kind: AxisKind,
     #[serde(default)]
@@ -290,6 +295,7 @@ impl TryFrom<RawAxisConfig> for AxisConfig {
         };
         let cfg = AxisConfig {
             name: axis,
+            tube: raw.tube,
             node_id: raw.node_id,
             kind: raw.kind,
             counts_per_unit,
@@ -320,6 +326,7 @@ impl From<AxisConfig> for RawAxisConfig {
     fn from(a: AxisConfig) -> RawAxisConfig {
         let mut raw = RawAxisConfig {
             name: Some(a.name),
+            tube: a.tube,
             node_id: a.node_id,
             kind: a.kind,
             direction: a.direction,
@@ -364,6 +371,7 @@ impl AxisConfig {
     pub fn linear(node_id: u8, name: &str, counts_per_mm: f64, min: f64, max: f64) -> AxisConfig {
         AxisConfig {
             name: name.to_owned(),
+            tube: None,
             node_id,
             kind: AxisKind::Linear,
             counts_per_unit: counts_per_mm,
@@ -381,6 +389,7 @@ impl AxisConfig {
     pub fn rotary(node_id: u8, name: &str, counts_per_rev: f64, min: f64, max: f64) -> AxisConfig {
         AxisConfig {
             name: name.to_owned(),
+            tube: None,
             node_id,
             kind: AxisKind::Rotary,
             counts_per_unit: counts_per_rev / TAU,

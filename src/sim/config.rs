@@ -257,22 +257,26 @@ impl SimSettings {
 pub fn default_axes() -> Vec<AxisConfig> {
     let mut axes = Vec::with_capacity(6);
     for tube in 1..=3u8 {
-        axes.push(AxisConfig::linear(
+        let mut axis = AxisConfig::linear(
             tube,
             &format!("tube{tube}_extension"),
             1_000.0,
             -200.0,
             50.0,
-        ));
+        );
+        axis.tube = Some(tube);
+        axes.push(axis);
     }
     for tube in 1..=3u8 {
-        axes.push(AxisConfig::rotary(
+        let mut axis = AxisConfig::rotary(
             tube + 3,
             &format!("tube{tube}_rotation"),
             16_384.0,
             -4.0 * std::f64::consts::PI,
             4.0 * std::f64::consts::PI,
-        ));
+        );
+        axis.tube = Some(tube);
+        axes.push(axis);
     }
     axes
 }

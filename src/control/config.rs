@@ -1,0 +1,236 @@
+//! The controller's own configuration sections: `[bus]`, `[control]` and `[recording]`
+//! (`[safety]` is in [`super::safety`], `[server]` in [`crate::server`]). Every key has a
+//! default; validation names the key and the rule.
+
+use serde::{Deserialize, Serialize};
+
+use crate::can::BusSpec;
+
+/// `[bus]`: where the drives are and the bus budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BusConfig {
+    /// `can0` on the bench, `vcan0` in HIL tests, `inproc` for the built-in simulator,
+    /// `udp://239.74.163.2:43113` between processes without kernel CAN.
+    pub interface: BusSpec,
+    /// Bit rate of the physical bus, for the load check (bit/s).
+    pub bitrate: u32,
+    /// Largest worst-case bus load accepted (fraction of the bit rate).
+    pub load_ceiling: f64,
+    /// Heartbeat producer time written to every drive (ms).
+    pub drive_heartbeat_ms: u64,
+    /// How long a drive's heartbeat may be missing before it is lost (ms).
+    pub heartbeat_timeout_ms: u64,
+    /// How long to wait for every drive's boot-up after the NMT reset (ms).
+    pub boot_timeout_ms: u64,
+    /// How long enabling every drive may take (ms).
+    pub enable_timeout_ms: u64,
+}
+
+impl Default for BusConfig {
+    fn default() -> Self {
+        BusConfig {
+            interface: BusSpec::Inproc {
+                name: "default".to_owned(),
+            },
+            bitrate: 1_000_000,
+            load_ceiling: 0.8,
+            drive_heartbeat_ms: 100,
+            heartbeat_timeout_ms: 300,
+            boot_timeout_ms: 3_000,
+            enable_timeout_ms: 3_000,
+        }
+    }
+}
+
+/// `[control]`: the loop and the motion it makes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Loop and SYNC rate (Hz); the bus budget bounds it (six drives: at most ~550 Hz at 1 Mbit/s).
+    pub rate_hz: f64,
+    /// SCHED_FIFO priority of the loop thread (1-99); 0 keeps the normal scheduler.
+    pub fifo_priority: i32,
+    /// Lock the process memory (mlockall) so page faults never stall a cycle.
+    pub lock_memory: bool,
+    /// Default tip speed of `move_tip` (mm/s).
+    pub tip_speed_mm_s: f64,
+    /// Highest tip speed an operator may ask for (mm/s).
+    pub max_tip_speed_mm_s: f64,
+    /// Tip acceleration along a `move_tip` path (mm/s^2).
+    pub tip_acceleration_mm_s2: f64,
+    /// How many mm one radian of tip orientation counts as, when timing a path.
+    pub orientation_mm_per_rad: f64,
+    /// Joint jerk limit as a multiple of the acceleration limit (1/s).
+    pub jerk_per_s: f64,
+    /// Fraction of each stage's velocity and acceleration limits the planner uses (0..1].
+    pub rate_fraction: f64,
+    /// A motion has arrived when the measured tip is this close to the target (mm) ...
+    pub arrival_tolerance_mm: f64,
+    /// ... or, for joint moves, every measured joint this close (mm or rad).
+    pub arrival_tolerance_joint: f64,
+    /// How long after the end of a path the measured tip may take to arrive (ms).
+    pub settle_timeout_ms: u64,
+    /// Jogs stop when not renewed within this time (ms), also inside the loop.
+    pub jog_timeout_ms: u64,
+    /// This many missed deadlines in a row are a fault.
+    pub max_consecutive_overruns: u32,
+    /// Home configuration: tube extensions (mm, innermost first) ...
+    pub home_beta_mm: Option<Vec<f64>>,
+    /// ... and rotations (rad).
+    pub home_alpha_rad: Option<Vec<f64>>,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            rate_hz: 500.0,
+            fifo_priority: 80,
+            lock_memory: true,
+            tip_speed_mm_s: 5.0,
+            max_tip_speed_mm_s: 20.0,
+            tip_acceleration_mm_s2: 20.0,
+            orientation_mm_per_rad: 20.0,
+            jerk_per_s: 20.0,
+            rate_fraction: 0.8,
+            arrival_tolerance_mm: 0.05,
+            arrival_tolerance_joint: 0.01,
+            settle_timeout_ms: 1_000,
+            jog_timeout_ms: 200,
+            max_consecutive_overruns: 10,
+            home_beta_mm: None,
+            home_alpha_rad: None,
+        }
+    }
+}
+
+/// `[recording]`: where runs are recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordingConfig {
+    /// Record every run (`runs/<start time>.mcap`).
+    pub enabled: bool,
+    /// Directory of the recordings.
+    pub directory: std::path::PathBuf,
+}
+
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        RecordingConfig {
+            enabled: true,
+            directory: "runs".into(),
+        }
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<(), String> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(format!("{key} must be a positive number, got {v}"))
+    }
+}
+
+impl BusConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        positive("bus.bitrate", f64::from(self.bitrate))?;
+        if !(self.load_ceiling > 0.0 && self.load_ceiling <= 1.0) {
+            return Err(format!(
+                "bus.load_ceiling must be in (0, 1], got {}",
+                self.load_ceiling
+            ));
+        }
+        for (key, v) in [
+            ("bus.drive_heartbeat_ms", self.drive_heartbeat_ms),
+            ("bus.heartbeat_timeout_ms", self.heartbeat_timeout_ms),
+            ("bus.boot_timeout_ms", self.boot_timeout_ms),
+            ("bus.enable_timeout_ms", self.enable_timeout_ms),
+        ] {
+            positive(key, v as f64)?;
+        }
+        if self.heartbeat_timeout_ms <= self.drive_heartbeat_ms {
+            return Err(format!(
+                "bus.heartbeat_timeout_ms ({}) must be longer than bus.drive_heartbeat_ms ({})",
+                self.heartbeat_timeout_ms, self.drive_heartbeat_ms
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl ControlConfig {
+    pub fn validate(&self, tube_count: usize) -> Result<(), String> {
+        if !(self.rate_hz.is_finite() && (1.0..=4_000.0).contains(&self.rate_hz)) {
+            return Err(format!(
+                "control.rate_hz must be between 1 and 4000, got {}",
+                self.rate_hz
+            ));
+        }
+        if !(0..=99).contains(&self.fifo_priority) {
+            return Err(format!(
+                "control.fifo_priority must be 0 (off) or 1-99, got {}",
+                self.fifo_priority
+            ));
+        }
+        for (key, v) in [
+            ("control.tip_speed_mm_s", self.tip_speed_mm_s),
+            ("control.max_tip_speed_mm_s", self.max_tip_speed_mm_s),
+            (
+                "control.tip_acceleration_mm_s2",
+                self.tip_acceleration_mm_s2,
+            ),
+            (
+                "control.orientation_mm_per_rad",
+                self.orientation_mm_per_rad,
+            ),
+            ("control.jerk_per_s", self.jerk_per_s),
+            ("control.arrival_tolerance_mm", self.arrival_tolerance_mm),
+            (
+                "control.arrival_tolerance_joint",
+                self.arrival_tolerance_joint,
+            ),
+        ] {
+            positive(key, v)?;
+        }
+        if self.tip_speed_mm_s > self.max_tip_speed_mm_s {
+            return Err(format!(
+                "control.tip_speed_mm_s ({}) is above control.max_tip_speed_mm_s ({})",
+                self.tip_speed_mm_s, self.max_tip_speed_mm_s
+            ));
+        }
+        if !(self.rate_fraction > 0.0 && self.rate_fraction <= 1.0) {
+            return Err(format!(
+                "control.rate_fraction must be in (0, 1], got {}",
+                self.rate_fraction
+            ));
+        }
+        for (key, v) in [
+            ("control.settle_timeout_ms", self.settle_timeout_ms),
+            ("control.jog_timeout_ms", self.jog_timeout_ms),
+        ] {
+            positive(key, v as f64)?;
+        }
+        for (key, home) in [
+            ("control.home_beta_mm", &self.home_beta_mm),
+            ("control.home_alpha_rad", &self.home_alpha_rad),
+        ] {
+            if let Some(values) = home {
+                if values.len() != tube_count {
+                    return Err(format!(
+                        "{key} has {} values, the robot has {tube_count} tubes",
+                        values.len()
+                    ));
+                }
+                if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+                    return Err(format!("{key} must hold finite numbers, got {v}"));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The cycle period.
+    pub fn period(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(1.0 / self.rate_hz)
+    }
+}
