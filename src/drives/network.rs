@@ -500,16 +500,23 @@ impl DriveNetwork {
     /// send one RPDO1 (controlword + target) per drive and SYNC. Events are in
     /// [`events`](Self::events) afterwards. No allocation.
     pub fn exchange(&mut self, now: Instant) -> Result<(), DrivesError> {
-        if !matches!(self.phase, Phase::Operational | Phase::Running) {
-            return Err(DrivesError::WrongPhase {
-                operation: "the cyclic exchange",
-                needed: Phase::Operational,
-                actual: self.phase,
-            });
-        }
+        self.receive(now)?;
+        self.transmit(now)
+    }
+
+    /// The first half of [`exchange`](Self::exchange): drain received frames and check timeouts,
+    /// so the control loop can compute this cycle's targets from fresh feedback (and act on a
+    /// fault it reveals) before [`transmit`](Self::transmit) sends them. No allocation.
+    pub fn receive(&mut self, now: Instant) -> Result<(), DrivesError> {
+        self.require_cyclic()?;
         self.events.clear();
         self.drain(now)?;
-        self.service_timers(now)?;
+        self.service_timers(now)
+    }
+
+    /// The second half of [`exchange`](Self::exchange): one RPDO1 per drive, then SYNC.
+    pub fn transmit(&mut self, now: Instant) -> Result<(), DrivesError> {
+        self.require_cyclic()?;
         for slot in 0..self.drives.len() {
             let command = self.next_command(slot, now);
             let node = self.drives[slot].node;
@@ -517,6 +524,18 @@ impl DriveNetwork {
         }
         let sync = self.sync.next_frame();
         self.send_cyclic(&sync, "send SYNC")
+    }
+
+    fn require_cyclic(&self) -> Result<(), DrivesError> {
+        if matches!(self.phase, Phase::Operational | Phase::Running) {
+            Ok(())
+        } else {
+            Err(DrivesError::WrongPhase {
+                operation: "the cyclic exchange",
+                needed: Phase::Operational,
+                actual: self.phase,
+            })
+        }
     }
 
     /// The RPDO contents for one drive this cycle.

@@ -276,9 +276,30 @@ struct DropCounters {
 /// Owned by the control-loop thread (it is `Send`, not `Clone`: each ring has one producer).
 pub struct LoopRecorder {
     state: rtrb::Producer<StateRecord>,
-    can: rtrb::Producer<CanRecord>,
+    can: Option<CanTap>,
     events: rtrb::Producer<LoopEvent>,
     drops: Arc<DropCounters>,
+}
+
+/// The CAN ring of a [`LoopRecorder`], taken out so a bus wrapper can record every frame it
+/// sends and receives where it happens. Never blocks, never allocates.
+pub struct CanTap {
+    can: rtrb::Producer<CanRecord>,
+    drops: Arc<DropCounters>,
+}
+
+impl CanTap {
+    /// Queues a CAN frame record; `false` if the ring was full and it was dropped (counted).
+    #[inline]
+    pub fn push(&mut self, record: &CanRecord) -> bool {
+        match self.can.push(*record) {
+            Ok(()) => true,
+            Err(rtrb::PushError::Full(_)) => {
+                self.drops.can.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+        }
+    }
 }
 
 impl LoopRecorder {
@@ -297,13 +318,16 @@ impl LoopRecorder {
     /// Queues a CAN frame record; `false` if the ring was full and it was dropped (counted).
     #[inline]
     pub fn push_can(&mut self, record: &CanRecord) -> bool {
-        match self.can.push(*record) {
-            Ok(()) => true,
-            Err(rtrb::PushError::Full(_)) => {
-                self.drops.can.fetch_add(1, Ordering::Relaxed);
-                false
-            }
+        match &mut self.can {
+            Some(tap) => tap.push(record),
+            // The tap was taken by a bus wrapper, which records the frames itself.
+            None => false,
         }
+    }
+
+    /// Hands the CAN ring to a bus wrapper (once); `push_can` records nothing afterwards.
+    pub fn take_can_tap(&mut self) -> Option<CanTap> {
+        self.can.take()
     }
 
     /// Queues an event (fault, limit) for `/cannula/events`; `false` if the ring was full and
@@ -511,7 +535,10 @@ impl Recorder {
             },
             LoopRecorder {
                 state: state_tx,
-                can: can_tx,
+                can: Some(CanTap {
+                    can: can_tx,
+                    drops: drops.clone(),
+                }),
                 events: event_tx,
                 drops,
             },
