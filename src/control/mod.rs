@@ -1,5 +1,11 @@
 //! The control loop: the fixed-rate thread and its timing ([`rt`]).
 
+pub mod bus_tap;
+pub mod command;
+pub mod config;
+pub mod cycle;
+pub mod daemon;
+pub mod handle;
 pub mod joint_move;
 pub mod rt;
 pub mod safety;

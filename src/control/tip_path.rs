@@ -157,6 +157,8 @@ pub struct TipStep {
     /// Fraction of the nominal path speed that the joint limits allowed this cycle (1 = none bound).
     pub speed_scale: f64,
     pub finished: bool,
+    /// Braking ended: the tip is at rest on the path, short of its end.
+    pub stopped: bool,
 }
 
 /// Follows a [`TipPath`] cycle by cycle.
@@ -174,6 +176,9 @@ pub struct TipMotion {
     dq_ds: [f64; MAX_JOINTS],
     /// The IK's distance from the path that counts as divergence (mm).
     divergence_mm: f64,
+    /// Decelerating to rest on the path (`stop`).
+    braking: bool,
+    last_ik: Option<IkResult>,
 }
 
 /// Attempts to shrink the path step when a joint limit binds, before giving up on the cycle.
@@ -202,7 +207,15 @@ impl TipMotion {
             theta: t,
             dq_ds: [0.0; MAX_JOINTS],
             divergence_mm,
+            braking: false,
+            last_ik: None,
         }
+    }
+
+    /// Decelerate to rest on the path with the path's deceleration; the next steps report
+    /// `stopped` once the tip is at rest.
+    pub fn brake(&mut self) {
+        self.braking = true;
     }
 
     pub fn path(&self) -> &TipPath {
@@ -232,11 +245,18 @@ impl TipMotion {
                 s_ddot_max = s_ddot_max.min(rates.acceleration[j] / self.dq_ds[j]);
             }
         }
-        // Speed up toward the nominal speed, and brake so that the path ends at rest.
-        let braking = (2.0 * s_ddot_max * (1.0 - self.s)).max(0.0).sqrt();
-        let mut s_dot = (self.s_dot + s_ddot_max * dt)
-            .min(s_dot_max)
-            .min(braking.max(s_ddot_max * dt));
+        let mut s_dot = if self.braking {
+            (self.s_dot - s_ddot_max * dt).max(0.0)
+        } else {
+            // Speed up toward the nominal speed, and brake so that the path ends at rest.
+            let braking = (2.0 * s_ddot_max * (1.0 - self.s)).max(0.0).sqrt();
+            (self.s_dot + s_ddot_max * dt)
+                .min(s_dot_max)
+                .min(braking.max(s_ddot_max * dt))
+        };
+        if self.braking && s_dot <= 0.0 {
+            return self.at_rest(model, ik_options);
+        }
         let mut speed_scale = 1.0;
         for _ in 0..SCALING_ATTEMPTS {
             let s_next = (self.s + s_dot * dt).min(1.0);
@@ -317,6 +337,7 @@ impl TipMotion {
             self.dq_ds = dq_ds;
         }
         let finished = s_next >= 1.0;
+        self.last_ik = Some(ik);
         self.s = s_next;
         self.s_dot = if finished { 0.0 } else { s_dot };
         self.joints = ik.joints;
@@ -327,6 +348,35 @@ impl TipMotion {
             s: self.s,
             speed_scale,
             finished,
+            stopped: false,
+        })
+    }
+
+    /// Braking is over: the tip rests at the current path point.
+    fn at_rest(
+        &mut self,
+        model: &Model,
+        ik_options: &IkOptions,
+    ) -> Result<TipStep, TipMotionError> {
+        self.s_dot = 0.0;
+        self.joint_velocity = [0.0; MAX_JOINTS];
+        let ik = match self.last_ik {
+            Some(ik) => ik,
+            None => {
+                let n = self.joints.n;
+                let target = self.path.target_at(self.s);
+                model
+                    .inverse(&target, &self.joints, Some(&self.theta[..n]), ik_options)
+                    .map_err(|source| TipMotionError::Kinematics { s: self.s, source })?
+            }
+        };
+        Ok(TipStep {
+            joints: self.joints,
+            ik,
+            s: self.s,
+            speed_scale: 0.0,
+            finished: false,
+            stopped: true,
         })
     }
 }
@@ -430,6 +480,47 @@ mod tests {
         }
         // 5.4 mm at 10 mm/s with ramps: more than 0.54 s of 2 ms cycles.
         assert!(steps.len() as f64 * 0.002 > path.metric_length_mm() / 10.0);
+    }
+
+    #[test]
+    fn braking_stops_the_tip_on_the_line_short_of_the_end() {
+        let model = model();
+        let rate = rates(100.0, 10.0);
+        let (q, sol) = start(&model);
+        let goal = IkTarget {
+            position_mm: sol.position() + Vector3::new(3.0, -2.0, 4.0),
+            direction: None,
+            roll_rad: None,
+        };
+        let path = TipPath::new(sol.position(), sol.tip.rotation, &goal, 20.0);
+        let limits = TipMotionLimits {
+            speed_mm_s: 10.0,
+            acceleration_mm_s2: 50.0,
+            mm_per_rad: 20.0,
+        };
+        let mut motion = TipMotion::new(path, limits, q, sol.theta(), 0.05);
+        let options = IkOptions::default();
+        for _ in 0..100 {
+            motion.step(&model, &rate, &options, 0.002).unwrap();
+        }
+        let s_at_brake = motion.progress();
+        motion.brake();
+        let mut stopped = None;
+        for _ in 0..1000 {
+            let step = motion.step(&model, &rate, &options, 0.002).unwrap();
+            assert!(!step.finished);
+            let off = path.distance_from_line(&step.ik.solution.position());
+            assert!(off < 1e-3, "braking left the line by {off} mm");
+            if step.stopped {
+                stopped = Some(step.s);
+                break;
+            }
+        }
+        let s_stop = stopped.expect("braking never came to rest");
+        assert!(
+            s_stop > s_at_brake && s_stop < 1.0,
+            "{s_at_brake} -> {s_stop}"
+        );
     }
 
     #[test]

@@ -1,0 +1,393 @@
+//! The controller daemon: from a configuration to a running loop with its operator interface
+//! and recording, and back down again.
+//!
+//! Start-up: the model and the stages from the configuration, the recorder, the bus (or the
+//! built-in simulated drives on an in-process bus), bring-up of every drive (NMT reset, boot-up,
+//! SDO configuration, NMT start, enable, each with a timeout that names the drive and state),
+//! then the loop thread at its fixed rate. Shutdown: stop any motion, disable the drives, stop
+//! the loop, shut the network down, finish the recording.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+
+use super::command::Envelope;
+use super::config::ControlConfig;
+use super::cycle::{ControlCycle, CycleSetup, CycleTiming, LoopRings};
+use super::handle::{HandleRings, LoopHandle, Planning};
+use super::rt::{acquire_realtime, monotonic_ns, PeriodicTimer, RtRequest};
+use super::safety::Safety;
+use super::tip_path::{JointRateLimits, MAX_JOINTS};
+use crate::can::{Bus, BusSpec};
+use crate::cia402::AxisConfig;
+use crate::config::Config;
+use crate::drives::{DriveNetwork, NetworkConfig};
+use crate::kinematics::{Joints, Model};
+use crate::record::{Recorder, RecorderConfig, RecordingSummary};
+use crate::sim::SimHandle;
+
+/// How a daemon is started.
+#[derive(Debug, Clone)]
+pub struct DaemonOptions {
+    pub config: Config,
+    /// The configuration file's text, stored in the recording.
+    pub config_text: String,
+    /// Drive the built-in simulated drives on an in-process bus instead of `[bus]`.
+    pub simulate: bool,
+    /// Record the run (`[recording]` decides where).
+    pub record: bool,
+    /// Ask for SCHED_FIFO and mlockall (`[control]`); tests turn it off.
+    pub realtime: bool,
+}
+
+/// What a finished run reports.
+#[derive(Debug)]
+pub struct RunReport {
+    pub timing: CycleTiming,
+    pub recording: Option<RecordingSummary>,
+    pub realtime_warnings: Vec<String>,
+}
+
+/// A running daemon: the loop thread, its handle, the recorder and the simulator.
+pub struct Daemon {
+    handle: LoopHandle,
+    stop: Arc<AtomicBool>,
+    loop_thread: Option<std::thread::JoinHandle<ControlCycle>>,
+    recorder: Option<Recorder>,
+    sim: Option<SimHandle>,
+    pump: Option<tokio::task::JoinHandle<()>>,
+    realtime_warnings: Vec<String>,
+    period: Duration,
+}
+
+/// The stages in loop order, or a clear error when the configuration has none.
+pub fn loop_axes(config: &Config) -> anyhow::Result<Vec<AxisConfig>> {
+    config.axes_in_loop_order().with_context(|| {
+        "the configuration has no [[axes]]: the daemon needs one linear and one rotary stage \
+         per tube (see config/default.toml)"
+    })
+}
+
+/// The home configuration: `[control] home_*` or the model's own.
+pub fn home_joints(model: &Model, control: &ControlConfig) -> anyhow::Result<Joints> {
+    let mut home = model.home();
+    if let Some(b) = &control.home_beta_mm {
+        home.beta_mm[..b.len()].copy_from_slice(b);
+    }
+    if let Some(a) = &control.home_alpha_rad {
+        home.alpha_rad[..a.len()].copy_from_slice(a);
+    }
+    model
+        .check_joints(&home)
+        .with_context(|| "control.home_beta_mm / home_alpha_rad is not a feasible configuration")?;
+    Ok(home)
+}
+
+fn rate_limits(axes: &[AxisConfig], control: &ControlConfig, n: usize) -> JointRateLimits {
+    let mut rates = JointRateLimits {
+        velocity: [1.0; MAX_JOINTS],
+        acceleration: [1.0; MAX_JOINTS],
+        n_tubes: n,
+    };
+    for (j, axis) in axes.iter().enumerate().take(2 * n) {
+        rates.velocity[j] = axis.max_velocity * control.rate_fraction;
+        rates.acceleration[j] = axis.max_acceleration * control.rate_fraction;
+    }
+    rates
+}
+
+fn network_config(config: &Config, axes: &[AxisConfig]) -> anyhow::Result<NetworkConfig> {
+    let period = config.control.period();
+    let mut net = NetworkConfig::from_axes(axes, period)
+        .map_err(|e| anyhow::anyhow!("[[axes]] node ids: {e}"))?;
+    let bus = &config.bus;
+    net.bitrate = bus.bitrate;
+    net.load_ceiling = bus.load_ceiling;
+    net.drive_heartbeat = Duration::from_millis(bus.drive_heartbeat_ms);
+    net.heartbeat_timeout = Duration::from_millis(bus.heartbeat_timeout_ms);
+    net.boot_timeout = Duration::from_millis(bus.boot_timeout_ms);
+    net.enable_timeout = Duration::from_millis(bus.enable_timeout_ms);
+    Ok(net)
+}
+
+impl Daemon {
+    /// Builds everything and starts the loop. Blocking (bring-up waits on the drives): call it
+    /// from `spawn_blocking` or before the runtime is busy. Needs a tokio runtime for the pump.
+    pub fn start(
+        options: DaemonOptions,
+        runtime: &tokio::runtime::Handle,
+    ) -> anyhow::Result<Daemon> {
+        let config = &options.config;
+        let model = Model::from_config(config).context("building the kinematic model")?;
+        let n = model.tube_count();
+        let axes = loop_axes(config)?;
+        let home = home_joints(&model, &config.control)?;
+        let safety = Safety::new(config.safety);
+        let rates = rate_limits(&axes, &config.control, n);
+        let mut jerk = [1.0; MAX_JOINTS];
+        for (jerk, acceleration) in jerk.iter_mut().zip(&rates.acceleration).take(2 * n) {
+            *jerk = acceleration * config.control.jerk_per_s;
+        }
+
+        let (recorder, mut loop_recorder) = if options.record && config.recording.enabled {
+            let mut cfg = RecorderConfig::new(&config.recording.directory);
+            cfg.config_toml = options.config_text.clone();
+            cfg.config_json = serde_json::to_string(config).ok();
+            cfg.tube_outer_diameters_mm =
+                config.tubes.iter().map(|t| t.outer_diameter_mm).collect();
+            let backbone_model = model.clone();
+            let backbone: crate::record::BackboneFn =
+                Box::new(move |state| backbone_polylines(&backbone_model, state));
+            let (recorder, rings) = Recorder::start(cfg, Some(backbone)).with_context(|| {
+                format!(
+                    "starting the recording in {}",
+                    config.recording.directory.display()
+                )
+            })?;
+            (Some(recorder), Some(rings))
+        } else {
+            (None, None)
+        };
+
+        let (bus, sim): (Box<dyn Bus>, Option<SimHandle>) = if options.simulate {
+            let nodes: Vec<_> = axes.iter().map(|a| config.sim.node(a.clone())).collect();
+            let name = format!("cannula-sim-{}", std::process::id());
+            let (master, sim) = crate::sim::SimRunner::spawn_inproc(&name, nodes)
+                .context("starting the simulated drives")?;
+            (Box::new(master), Some(sim))
+        } else {
+            let spec: &BusSpec = &config.bus.interface;
+            (
+                spec.open()
+                    .with_context(|| format!("opening the CAN bus {spec}"))?,
+                None,
+            )
+        };
+        let bus: Box<dyn Bus> = match loop_recorder.as_mut().and_then(|r| r.take_can_tap()) {
+            Some(tap) => Box::new(super::bus_tap::RecordingBus::new(bus, tap)),
+            None => bus,
+        };
+
+        let mut network = DriveNetwork::new(bus, network_config(config, &axes)?)
+            .context("configuring the drive network")?;
+        tracing::info!(drives = axes.len(), bus = %network_bus_name(config, options.simulate), "bringing up the drives");
+        network.bring_up().context("bringing up the drives")?;
+        tracing::info!("every drive is in operation enabled (CSP); handing over to the loop");
+
+        let (commands_tx, commands_rx) = rtrb::RingBuffer::<Envelope>::new(64);
+        let (acks_tx, acks_rx) = rtrb::RingBuffer::new(64);
+        let (status_tx, status_rx) = rtrb::RingBuffer::new(1024);
+        let (retired_tx, retired_rx) = rtrb::RingBuffer::new(64);
+        let planning = Planning {
+            model: model.clone(),
+            safety,
+            control: config.control.clone(),
+            rates,
+            jerk,
+            home,
+        };
+        let (handle, pump) = LoopHandle::new(
+            HandleRings {
+                commands: commands_tx,
+                acks: acks_rx,
+                status: status_rx,
+                retired: retired_rx,
+            },
+            planning,
+            recorder.as_ref().map(|r| r.handle()),
+        );
+        let pump = runtime.spawn(pump);
+
+        let setup = CycleSetup {
+            model,
+            safety,
+            axes,
+            control: config.control.clone(),
+            network,
+            rings: LoopRings {
+                commands: commands_rx,
+                acks: acks_tx,
+                status: status_tx,
+                retired: retired_tx,
+            },
+            recorder: loop_recorder,
+        };
+        let stop = Arc::new(AtomicBool::new(false));
+        let period = config.control.period();
+        let request = RtRequest {
+            fifo_priority: (options.realtime && config.control.fifo_priority > 0)
+                .then_some(config.control.fifo_priority),
+            lock_memory: options.realtime && config.control.lock_memory,
+        };
+        let (grant_tx, grant_rx) = std::sync::mpsc::channel();
+        let thread_stop = stop.clone();
+        let loop_thread = std::thread::Builder::new()
+            .name("cannula-loop".into())
+            .spawn(move || {
+                let grant = acquire_realtime(request);
+                let _ = grant_tx.send(grant.warnings);
+                let start = monotonic_ns();
+                let mut cycle = ControlCycle::new(setup, start);
+                let mut timer = PeriodicTimer::new(period);
+                while !thread_stop.load(Ordering::Relaxed) {
+                    let tick = timer.wait();
+                    cycle.run(&tick, monotonic_ns());
+                }
+                cycle
+            })
+            .context("spawning the control loop thread")?;
+        let realtime_warnings = grant_rx.recv().unwrap_or_default();
+        for w in &realtime_warnings {
+            tracing::warn!("{w}");
+        }
+        Ok(Daemon {
+            handle,
+            stop,
+            loop_thread: Some(loop_thread),
+            recorder,
+            sim,
+            pump: Some(pump),
+            realtime_warnings,
+            period,
+        })
+    }
+
+    pub fn handle(&self) -> LoopHandle {
+        self.handle.clone()
+    }
+
+    pub fn sim(&self) -> Option<&SimHandle> {
+        self.sim.as_ref()
+    }
+
+    /// The recording being written (`.mcap.partial` until the run finishes).
+    pub fn recording_path(&self) -> Option<std::path::PathBuf> {
+        self.recorder
+            .as_ref()
+            .map(|r| r.partial_path().to_path_buf())
+    }
+
+    /// Stops motion, disables the drives, stops the loop and finishes the recording.
+    pub async fn shutdown(mut self) -> anyhow::Result<RunReport> {
+        use crate::server::{Command, Controller, Mode, Origin, Transport};
+        let origin = Origin {
+            connection: 0,
+            transport: Transport::Unix,
+        };
+        let handle = self.handle.clone();
+        if handle.latest().is_some_and(|s| s.motion.is_some()) {
+            let _ = handle.execute(origin, Command::Stop).await;
+            wait_until(&handle, Duration::from_secs(3), |s| s.motion.is_none()).await;
+        }
+        if handle.latest().is_some_and(|s| s.mode != Mode::Fault) {
+            let _ = handle.execute(origin, Command::Disable).await;
+            wait_until(&handle, Duration::from_secs(2), |s| {
+                s.mode == Mode::Disabled
+            })
+            .await;
+        }
+        // A few more cycles so the drives see the disable before the loop ends.
+        tokio::time::sleep(self.period * 5).await;
+        self.stop.store(true, Ordering::Relaxed);
+        let thread = self
+            .loop_thread
+            .take()
+            .expect("the loop runs until shutdown");
+        let (timing, mut cycle) = tokio::task::spawn_blocking(move || {
+            let mut cycle = thread
+                .join()
+                .map_err(|_| anyhow::anyhow!("the control loop thread panicked"))?;
+            match cycle.network_mut().shutdown() {
+                Ok(still) if !still.is_empty() => {
+                    tracing::warn!(nodes = ?still, "drives still enabled at shutdown")
+                }
+                Ok(_) => {}
+                Err(e) => tracing::warn!("drive network shutdown: {e}"),
+            }
+            anyhow::Ok((cycle.timing().clone(), cycle))
+        })
+        .await??;
+        // The loop's rings are gone: the pump answers what is left and ends.
+        drop(cycle.take_recorder());
+        drop(cycle);
+        if let Some(pump) = self.pump.take() {
+            let _ = tokio::time::timeout(Duration::from_secs(1), pump).await;
+        }
+        if let Some(sim) = self.sim.take() {
+            if let Err(e) = sim.stop() {
+                tracing::warn!("stopping the simulated drives: {e}");
+            }
+        }
+        let recording = match self.recorder.take() {
+            Some(rec) => Some(
+                tokio::task::spawn_blocking(move || rec.finish())
+                    .await?
+                    .context("finishing the recording")?,
+            ),
+            None => None,
+        };
+        Ok(RunReport {
+            timing,
+            recording,
+            realtime_warnings: std::mem::take(&mut self.realtime_warnings),
+        })
+    }
+}
+
+fn network_bus_name(config: &Config, simulate: bool) -> String {
+    if simulate {
+        "built-in simulator (in-process)".to_owned()
+    } else {
+        config.bus.interface.to_string()
+    }
+}
+
+/// Polls the latest status until `done` holds or `timeout` passes.
+pub async fn wait_until(
+    handle: &LoopHandle,
+    timeout: Duration,
+    done: impl Fn(&super::command::LoopStatus) -> bool,
+) -> bool {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        if handle.latest().is_some_and(|s| done(&s)) {
+            return true;
+        }
+        if tokio::time::Instant::now() >= deadline {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+/// One polyline (mm) per tube along the measured backbone, for `/cannula/backbone` (runs on
+/// the recorder's thread, off the loop).
+fn backbone_polylines(model: &Model, state: &crate::record::StateRecord) -> Vec<Vec<[f64; 3]>> {
+    let n = state.tubes().min(model.tube_count());
+    let Ok(q) = Joints::new(
+        &state.measured.translation_mm[..n],
+        &state.measured.rotation_rad[..n],
+    ) else {
+        return Vec::new();
+    };
+    let Ok(solution) = model.forward_unchecked(&q, None) else {
+        return Vec::new();
+    };
+    let mut points = Vec::new();
+    if model.backbone(&solution, 1.0, &mut points).is_err() {
+        return Vec::new();
+    }
+    // Tube i covers the free length from the front plate to its own tip, beta_i + L_i.
+    (0..n)
+        .map(|i| {
+            let tip_s = q.beta_mm[i] + model.tubes()[i].length_mm();
+            points
+                .iter()
+                .filter(|p| p.s_mm <= tip_s + 1e-9)
+                .map(|p| p.position_mm)
+                .collect()
+        })
+        .collect()
+}
