@@ -16,6 +16,10 @@ struct Cli {
 enum Command {
     /// Kinematics: forward, inverse and the design check, as JSON lines.
     Kin(cannula::cli::kin::KinArgs),
+    /// The controller daemon: drives the stages at a fixed rate, serves the operator socket.
+    Run(cannula::cli::run::RunArgs),
+    /// The daemon on the built-in simulator: a short tour of tip poses, recorded to MCAP.
+    Demo(cannula::cli::run::DemoArgs),
     /// Simulated CiA 402 motor drives on a CAN bus.
     Sim(cannula::cli::sim::SimArgs),
     /// CAN bus tools: dump and send frames on any bus (candump/cansend notation).
@@ -46,6 +50,8 @@ fn main() -> anyhow::Result<()> {
     init_tracing(cli.log_level.as_deref());
     match cli.command {
         Command::Kin(args) => cannula::cli::kin::run(args),
+        Command::Run(args) => cannula::cli::run::run(args),
+        Command::Demo(args) => cannula::cli::run::demo(args),
         Command::Sim(args) => cannula::cli::sim::run(args),
         Command::Can(args) => cannula::cli::can::run(args),
         Command::Drives(args) => cannula::cli::drives::run(args),

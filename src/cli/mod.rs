@@ -5,4 +5,5 @@ pub mod ctl;
 pub mod drives;
 pub mod kin;
 pub mod recover;
+pub mod run;
 pub mod sim;

@@ -1,0 +1,317 @@
+//! `cannula run`, `cannula demo` and `cannula bench loop`: the controller daemon, a tour of tip
+//! poses on the built-in simulator, and the loop's timing benchmark.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+
+use crate::config::Config;
+use crate::control::daemon::{wait_until, Daemon, DaemonOptions, RunReport};
+use crate::control::handle::LoopHandle;
+use crate::control::rt::Percentiles;
+use crate::server::{
+    Command, Controller, Mode, MotionOutcome, MoveTip, Origin, Outcome, Server, Transport,
+};
+
+/// `cannula run`: the daemon.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// The robot description (tubes, stages, bus, control, safety, server, recording).
+    #[arg(long, default_value = "config/default.toml")]
+    pub config: PathBuf,
+    /// Drive the built-in simulated drives (in-process) instead of the configured bus.
+    #[arg(long)]
+    pub sim: bool,
+    /// The operator socket (overrides server.socket_path).
+    #[arg(long)]
+    pub socket: Option<PathBuf>,
+    /// Where to record (overrides recording.directory).
+    #[arg(long)]
+    pub record_dir: Option<PathBuf>,
+    /// Do not record this run.
+    #[arg(long)]
+    pub no_record: bool,
+    /// Do not ask for SCHED_FIFO and mlockall.
+    #[arg(long)]
+    pub no_realtime: bool,
+}
+
+fn load(path: &PathBuf) -> anyhow::Result<(Config, String)> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the configuration {}", path.display()))?;
+    let (config, warnings) =
+        Config::from_toml_str(&text).with_context(|| format!("in {}", path.display()))?;
+    for w in warnings {
+        tracing::warn!("{}: {w}", path.display());
+    }
+    Ok((config, text))
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+async fn start(options: DaemonOptions) -> anyhow::Result<Daemon> {
+    let runtime = tokio::runtime::Handle::current();
+    tokio::task::spawn_blocking(move || Daemon::start(options, &runtime)).await?
+}
+
+async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let (Ok(mut term), Ok(mut int)) = (
+        signal(SignalKind::terminate()),
+        signal(SignalKind::interrupt()),
+    ) else {
+        // Without signal handlers the daemon could not stop cleanly: wait forever instead of
+        // stopping at once.
+        std::future::pending::<()>().await;
+        return;
+    };
+    tokio::select! {
+        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+        _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+    }
+}
+
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    let (mut config, text) = load(&args.config)?;
+    if let Some(socket) = args.socket {
+        config.server.socket_path = socket;
+    }
+    if let Some(dir) = args.record_dir {
+        config.recording.directory = dir;
+    }
+    let options = DaemonOptions {
+        config: config.clone(),
+        config_text: text,
+        simulate: args.sim,
+        record: !args.no_record,
+        realtime: !args.no_realtime,
+    };
+    runtime()?.block_on(async move {
+        let daemon = start(options).await?;
+        if let Some(path) = daemon.recording_path() {
+            tracing::info!("recording to {}", path.display());
+        }
+        let server = Server::bind(&config.server, Arc::new(daemon.handle()))
+            .await
+            .context("starting the operator interface")?;
+        tracing::info!(
+            socket = %config.server.socket_path.display(),
+            "ready: the drives are enabled and holding; send commands with `cannula ctl`"
+        );
+        server.run(shutdown_signal()).await;
+        let report = daemon.shutdown().await?;
+        print_report(&report);
+        Ok(())
+    })
+}
+
+fn ms(ns: u64) -> String {
+    format!("{:.3} ms", ns as f64 * 1e-6)
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1} us", ns as f64 * 1e-3)
+}
+
+fn line(name: &str, p: &Percentiles, f: fn(u64) -> String) -> String {
+    format!(
+        "{name:<22} p50 {:>10}  p99 {:>10}  p99.9 {:>10}  max {:>10}  ({} samples)",
+        f(p.p50_ns),
+        f(p.p99_ns),
+        f(p.p999_ns),
+        f(p.max_ns),
+        p.count
+    )
+}
+
+fn print_report(report: &RunReport) {
+    let t = &report.timing;
+    println!("cycles: {}, overruns: {}", t.cycles, t.overruns);
+    println!(
+        "{}",
+        line("wake-up lateness", &t.lateness.percentiles(), ms)
+    );
+    println!("{}", line("cycle compute", &t.compute.percentiles(), us));
+    println!("{}", line("IK per cycle", &t.ik.percentiles(), us));
+    if let Some(rec) = &report.recording {
+        println!("recording: {}", rec.path.display());
+        let st = &rec.stats;
+        println!(
+            "recorder: {} messages written ({} state, {} CAN frames); dropped: {} state, {} CAN, {} events, {} operator",
+            rec.messages.values().sum::<u64>(),
+            st.state_written,
+            st.can_written,
+            st.state_dropped,
+            st.can_dropped,
+            st.event_dropped,
+            st.async_dropped
+        );
+    }
+    for w in &report.realtime_warnings {
+        println!("warning: {w}");
+    }
+}
+
+/// `cannula demo`: the daemon on the built-in simulator, a tour of tip poses.
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    /// The robot description.
+    #[arg(long, default_value = "config/default.toml")]
+    pub config: PathBuf,
+    /// Where to record.
+    #[arg(long, default_value = "runs")]
+    pub record_dir: PathBuf,
+    /// Tip speed of the tour (mm/s).
+    #[arg(long, default_value_t = 5.0)]
+    pub speed: f64,
+}
+
+const OPERATOR: Origin = Origin {
+    connection: 0,
+    transport: Transport::Unix,
+};
+
+/// Sends one command and waits for the motion it starts to end; returns how it ended.
+async fn motion(
+    handle: &LoopHandle,
+    command: Command,
+    timeout: Duration,
+) -> anyhow::Result<(MotionOutcome, Option<String>, Duration)> {
+    let name = command.name();
+    let started = Instant::now();
+    let outcome = handle
+        .execute(OPERATOR, command)
+        .await
+        .map_err(|e| anyhow::anyhow!("{name} refused: {}", e.message))?;
+    let Outcome::MotionStarted { motion_id } = outcome else {
+        anyhow::bail!("{name} started no motion");
+    };
+    let ended = wait_until(handle, timeout, |s| {
+        s.last_motion.is_some_and(|m| m.id == motion_id)
+    })
+    .await;
+    let status = handle.latest().context("no status from the loop")?;
+    if !ended {
+        anyhow::bail!(
+            "{name} did not finish within {timeout:?} (mode {:?})",
+            status.mode
+        );
+    }
+    let end = status.last_motion.expect("checked above");
+    Ok((
+        end.outcome,
+        end.reason.map(|r| r.to_string()),
+        started.elapsed(),
+    ))
+}
+
+pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    let (mut config, text) = load(&args.config)?;
+    config.recording.directory = args.record_dir;
+    let options = DaemonOptions {
+        config,
+        config_text: text,
+        simulate: true,
+        record: true,
+        realtime: false,
+    };
+    runtime()?.block_on(async move {
+        println!("demo: starting the daemon on the built-in simulator (six CiA 402 drives, in-process CAN)");
+        let daemon = start(options).await?;
+        let handle = daemon.handle();
+        let tour = tour(&handle, args.speed).await;
+        if let Some(mark) = &tour.as_ref().err() {
+            println!("demo: tour stopped: {mark:#}");
+        }
+        let report = daemon.shutdown().await?;
+        print_report(&report);
+        let results = tour?;
+        let worst = results.iter().map(|r| r.1).fold(0.0, f64::max);
+        println!(
+            "demo: {} targets reached, worst measured tip error {:.4} mm",
+            results.len(),
+            worst
+        );
+        Ok(())
+    })
+}
+
+/// enable, home, several move_tip targets around home, home again.
+async fn tour(handle: &LoopHandle, speed: f64) -> anyhow::Result<Vec<(String, f64)>> {
+    anyhow::ensure!(
+        handle.wait_first_status(Duration::from_secs(2)).await,
+        "the control loop did not start"
+    );
+    handle
+        .execute(OPERATOR, Command::Enable)
+        .await
+        .map_err(|e| anyhow::anyhow!("enable refused: {}", e.message))?;
+    anyhow::ensure!(
+        wait_until(handle, Duration::from_secs(5), |s| s.mode == Mode::Hold).await,
+        "the drives did not enable"
+    );
+    println!("demo: enabled; homing");
+    let (outcome, why, took) = motion(handle, Command::Home, Duration::from_secs(60)).await?;
+    anyhow::ensure!(
+        outcome == MotionOutcome::Completed,
+        "home ended {outcome:?}: {why:?}"
+    );
+    let home = handle.latest().context("no status")?;
+    let base = home.tip_position_mm;
+    println!(
+        "demo: homed in {:.2} s; tip at ({:.2}, {:.2}, {:.2}) mm",
+        took.as_secs_f64(),
+        base.x,
+        base.y,
+        base.z
+    );
+    let offsets: [(&str, [f64; 3]); 5] = [
+        ("up 4 mm", [0.0, 0.0, 4.0]),
+        ("left 4 mm", [0.0, 4.0, 4.0]),
+        ("back 3 mm", [-3.0, 4.0, 0.0]),
+        ("right 4 mm", [-3.0, -4.0, 0.0]),
+        ("down 3 mm", [0.0, -4.0, -3.0]),
+    ];
+    let mut results = Vec::new();
+    for (name, d) in offsets {
+        let target = [base.x + d[0], base.y + d[1], base.z + d[2]];
+        let command = Command::MoveTip(MoveTip {
+            position_mm: target,
+            direction: None,
+            roll_rad: None,
+            speed_mm_s: Some(speed),
+        });
+        let (outcome, why, took) = motion(handle, command, Duration::from_secs(60)).await?;
+        let s = handle.latest().context("no status")?;
+        let error = (s.tip_position_mm - nalgebra::Vector3::from(target)).norm();
+        println!(
+            "demo: move_tip {name:<11} -> ({:7.2}, {:7.2}, {:7.2}) mm: {outcome:?} in {:.2} s, measured tip {:.4} mm from target{}",
+            target[0],
+            target[1],
+            target[2],
+            took.as_secs_f64(),
+            error,
+            why.map(|w| format!(" ({w})")).unwrap_or_default()
+        );
+        anyhow::ensure!(
+            outcome == MotionOutcome::Completed,
+            "move_tip {name} ended {outcome:?}"
+        );
+        results.push((name.to_owned(), error));
+    }
+    let (outcome, why, took) = motion(handle, Command::Home, Duration::from_secs(60)).await?;
+    anyhow::ensure!(
+        outcome == MotionOutcome::Completed,
+        "home ended {outcome:?}: {why:?}"
+    );
+    println!("demo: back home in {:.2} s", took.as_secs_f64());
+    Ok(results)
+}
