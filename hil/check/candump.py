@@ -103,7 +103,7 @@ def read_log(
             if not m:
                 problems.append(f"line {number}: not a candump -l line: {text!r}")
                 continue
-            if len(m["id"]) == 8:
+            if len(m["id"]) == 8 and canopen:
                 problems.append(f"line {number}: extended identifier {m['id']} on a CANopen bus")
                 continue
             if m["data"].startswith("R") and canopen:

@@ -132,14 +132,17 @@ class CandumpCheck(unittest.TestCase):
                 self.assertIn(expected, err)
 
     def test_format_only_accepts_any_id_but_not_garbage(self):
-        lines = ["(1.000000) vcan0 7E5#00", "(1.000100) vcan0 123#R", "(1.000200) vcan0 000#"]
+        lines = ["(1.000000) vcan0 7E5#00", "(1.000100) vcan0 123#R", "(1.000200) vcan0 000#",
+                 "(1.000250) vcan0 12345678#0102"]
         self.assertEqual(self.run_check(lines)[0], 1)
         status, out, err = self.run_check(lines, "--format-only")
         self.assertEqual(status, 0, err)
-        self.assertEqual(json.loads(out)["frames"], 3)
-        status, _, err = self.run_check(lines + ["(1.0003) vcan0 123#00"], "--format-only")
-        self.assertEqual(status, 1)
-        self.assertIn("line 4: not a candump -l line", err)
+        self.assertEqual(json.loads(out)["frames"], 4)
+        for bad in ["(1.0003) vcan0 123#00", "(1.000300) vcan0 123##0112233"]:
+            with self.subTest(bad=bad):
+                status, _, err = self.run_check(lines + [bad], "--format-only")
+                self.assertEqual(status, 1)
+                self.assertIn("line 5: not a candump -l line", err)
 
     def test_ignored_marker_ids_are_left_out(self):
         lines = ["(1.000000) vcan0 7FF#48494C3E"] + cycle_lines(1.001, 3)

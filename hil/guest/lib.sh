@@ -49,9 +49,10 @@ hil_bus_log_stop() {
     [ -e "$HIL_CANDUMP_LOG" ] || hil_fail "candump left no log in $HIL_OUT"
 }
 
-# A candump -l line: "(seconds.micros) vcan0 ID#DATA" with a 3-digit standard id and 0-8 data
-# bytes, or "ID#R" / "ID#Rn" for a remote frame.
-HIL_CANDUMP_LINE='^\([0-9]+\.[0-9]{6}\) vcan0 [0-7][0-9A-F]{2}#(([0-9A-F]{2}){0,8}|R[0-8]?)$'
+# A candump -l line of a classic frame: "(seconds.micros) vcan0 ID#DATA" with a 3-digit standard
+# or 8-digit extended id and 0-8 data bytes, or "ID#R" / "ID#Rn" for a remote frame. CAN FD
+# ("ID##...") is not well-formed here: the project's buses are classic.
+HIL_CANDUMP_LINE='^\([0-9]+\.[0-9]{6}\) vcan0 ([0-7][0-9A-F]{2}|[01][0-9A-F]{7})#(([0-9A-F]{2}){0,8}|R[0-8]?)$'
 
 hil_candump_check_format() {
     bad=$(grep -vcE "$HIL_CANDUMP_LINE" "$1")
