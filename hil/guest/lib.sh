@@ -9,6 +9,12 @@
 #   hil_candump_check_format F  fail unless every line of F is a well-formed classic frame
 #   hil_candump_count F ID      number of frames with 11-bit identifier ID (3 hex digits) in F
 #   hil_send ID#DATA            cansend on vcan0, failing the scenario if it fails
+# Separate processes (NAME: letters, digits, _):
+#   hil_spawn NAME CMD...       start CMD in the background, output in $HIL_OUT/NAME.log
+#   hil_running NAME            true while it runs
+#   hil_wait_exit NAME SECS     wait for it to end (fail after SECS); its status in HIL_STATUS
+#   hil_stop NAME               SIGTERM (SIGKILL after 5 s), then as hil_wait_exit
+#   hil_wait_until SECS WHAT CMD...   poll CMD every 0.1 s; fail "timed out ... waiting for WHAT"
 
 export HIL_BUS=vcan0
 export HIL_CONFIG=/hil/config
@@ -68,4 +74,60 @@ hil_candump_count() {
 
 hil_send() {
     cansend "$HIL_BUS" "$1" || hil_fail "cansend $HIL_BUS $1 failed"
+}
+
+hil_spawn() {
+    case $1 in *[!A-Za-z0-9_]* | "") hil_fail "hil_spawn: bad process name '$1'" ;; esac
+    hil_name=$1
+    shift
+    "$@" >"$HIL_OUT/$hil_name.log" 2>&1 &
+    eval "HIL_PID_$hil_name=$!"
+}
+
+# Sets hil_p to the pid of the process spawned as NAME (no subshell, so hil_fail ends the scenario).
+hil_pid() {
+    eval "hil_p=\${HIL_PID_$1:-}"
+    [ -n "$hil_p" ] || hil_fail "no process '$1' was spawned"
+}
+
+# A child that has ended stays a zombie until waited for: 'kill -0' would still succeed.
+hil_running() {
+    hil_pid "$1"
+    [ -e "/proc/$hil_p/stat" ] && [ "$(sed 's/.*) //' "/proc/$hil_p/stat" | cut -c1)" != Z ]
+}
+
+hil_wait_exit() {
+    hil_pid "$1"
+    hil_ticks=$(($2 * 10))
+    while hil_running "$1"; do
+        [ "$hil_ticks" -gt 0 ] || hil_fail "$1 (pid $hil_p) still running after $2 s"
+        sleep 0.1
+        hil_ticks=$((hil_ticks - 1))
+    done
+    wait "$hil_p"
+    # shellcheck disable=SC2034 # read by the scenarios
+    HIL_STATUS=$?
+}
+
+hil_stop() {
+    hil_pid "$1"
+    kill -TERM "$hil_p" 2>/dev/null
+    hil_ticks=50
+    while hil_running "$1" && [ "$hil_ticks" -gt 0 ]; do
+        sleep 0.1
+        hil_ticks=$((hil_ticks - 1))
+    done
+    hil_running "$1" && kill -KILL "$hil_p" 2>/dev/null
+    hil_wait_exit "$1" 5
+}
+
+hil_wait_until() {
+    hil_secs=$1 hil_what=$2
+    shift 2
+    hil_ticks=$((hil_secs * 10))
+    until "$@"; do
+        [ "$hil_ticks" -gt 0 ] || hil_fail "timed out after $hil_secs s waiting for $hil_what"
+        sleep 0.1
+        hil_ticks=$((hil_ticks - 1))
+    done
 }
