@@ -27,8 +27,9 @@ from dataclasses import dataclass
 
 LINE = re.compile(
     r"^\((?P<ts>\d+\.\d{6})\) (?P<iface>\S+) (?P<id>[0-9A-F]{3}|[0-9A-F]{8})#"
-    r"(?P<data>(?:[0-9A-F]{2}){0,8}|R[0-8]?)$"
+    r"(?P<data>(?:[0-9A-F]{2}){0,8}|R[0-8]?)(?: [RT])?$"
 )
+# The optional " R" / " T" (received / transmitted) is how python-can's logger writes this format.
 
 NMT_COMMANDS = {0x01, 0x02, 0x80, 0x81, 0x82}
 HEARTBEAT_STATES = {0x00, 0x04, 0x05, 0x7F}
@@ -115,7 +116,7 @@ def read_log(
             data = b"" if m["data"].startswith("R") else bytes.fromhex(m["data"])
             why = frame_problem(cob_id, data) if canopen else None
             if why:
-                problems.append(f"line {number}: {text.split(' ', 2)[2]}: {why}")
+                problems.append(f"line {number}: {text.split(' ')[2]}: {why}")
             frames.append(Frame(number, float(m["ts"]), cob_id, data))
     return frames
 

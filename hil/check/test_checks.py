@@ -144,6 +144,14 @@ class CandumpCheck(unittest.TestCase):
                 self.assertEqual(status, 1)
                 self.assertIn("line 5: not a candump -l line", err)
 
+    def test_python_can_direction_suffix_is_accepted(self):
+        lines = [l + " R" for l in cycle_lines(1.0, 3)]
+        status, out, err = self.run_check(lines, "--nodes", "1-6")
+        self.assertEqual(status, 0, err)
+        self.assertEqual(json.loads(out)["periods_checked"], 3)
+        status, _, err = self.run_check(["(1.000000) vcan0 000#0100 X"])
+        self.assertEqual(status, 1)
+
     def test_ignored_marker_ids_are_left_out(self):
         lines = ["(1.000000) vcan0 7FF#48494C3E"] + cycle_lines(1.001, 3)
         self.assertEqual(self.run_check(lines)[0], 1)
