@@ -9,6 +9,7 @@
 //! - [`cia402`]: the CiA 402 drive profile (state machine, modes, axis units), sans-IO.
 //! - [`sim`]: simulated CiA 402 drives for tests and the built-in simulator.
 //! - [`record`]: MCAP recording of runs (writer thread, loop-side rings) and crash recovery.
+//! - [`review`]: post-run review of a recording (summary, plots, HTML report, CSV export).
 //! - [`cli`]: the subcommands' implementations behind the thin `cannula` binary.
 
 pub mod can;
@@ -18,4 +19,5 @@ pub mod cli;
 pub mod config;
 pub mod kinematics;
 pub mod record;
+pub mod review;
 pub mod sim;

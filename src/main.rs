@@ -20,6 +20,8 @@ enum Command {
     Sim(cannula::cli::sim::SimArgs),
     /// Turn a recording left by a crash (NAME.mcap.partial) into a valid NAME.mcap.
     Recover(cannula::cli::recover::RecoverArgs),
+    /// Review a recorded run: summary, plots, HTML report, CSV export.
+    Review(cannula::cli::review::ReviewArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -42,5 +44,6 @@ fn main() -> anyhow::Result<()> {
         Command::Kin(args) => cannula::cli::kin::run(args),
         Command::Sim(args) => cannula::cli::sim::run(args),
         Command::Recover(args) => cannula::cli::recover::run(args),
+        Command::Review(args) => cannula::cli::review::run(args),
     }
 }

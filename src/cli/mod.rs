@@ -2,4 +2,5 @@
 
 pub mod kin;
 pub mod recover;
+pub mod review;
 pub mod sim;
