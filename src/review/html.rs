@@ -322,6 +322,9 @@ pub fn page(s: &Summary, svgs: &[(&'static str, String)]) -> String {
             "backbone" => "Backbone shape at chosen times, in two projections.",
             _ => "",
         };
+        // Inline SVG in HTML needs no namespace declaration; dropping it leaves the page with
+        // no URL at all.
+        let svg = svg.replacen(" xmlns=\"http://www.w3.org/2000/svg\"", "", 1);
         let _ = write!(
             h,
             "<figure id=\"plot-{name}\" class=\"plot\"><figcaption>{caption}</figcaption>{svg}</figure>"

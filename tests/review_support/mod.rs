@@ -9,7 +9,7 @@
 #![allow(dead_code, clippy::needless_range_loop)]
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -61,6 +61,8 @@ pub const FAULT_CYCLE: u64 = 1300;
 pub const STALL_AT: u64 = 2050;
 pub const DROPPED: u64 = 40;
 pub const STATE_RING: usize = 256;
+/// How far an unpaced run may run ahead of the writer, in cycles (well inside both rings).
+const UNPACED_LEAD: u64 = 2000;
 pub const MARK_START: (u64, &str) = (600, "start of sweep");
 pub const MARK_END: (u64, &str) = (1900, "end of sweep");
 pub const STABILITY_MIN: (u64, f64) = (1111, 0.21);
@@ -173,7 +175,12 @@ pub fn record_run(dir: &Path, spec: &Spec) -> Truth {
     let entered_tx = Mutex::new(entered_tx);
     let release_rx = Mutex::new(release_rx);
     let flag = stalled.clone();
+    // The last cycle the writer has reached (the callback runs on the writer thread): unpaced
+    // runs wait on it so the rings never overflow.
+    let progress = Arc::new(AtomicU64::new(0));
+    let writer_at = progress.clone();
     let backbone: cannula::record::BackboneFn = Box::new(move |s: &StateRecord| {
+        writer_at.store(s.cycle, Ordering::Relaxed);
         if s.cycle >= STALL_AT && !flag.swap(true, Ordering::SeqCst) {
             let _ = entered_tx.lock().unwrap().send(());
             let _ = release_rx.lock().unwrap().recv();
@@ -218,6 +225,11 @@ pub fn record_run(dir: &Path, spec: &Spec) -> Truth {
             continue;
         }
         let time_ns = t0 + cycle * PERIOD_NS;
+        if !spec.paced {
+            while cycle > progress.load(Ordering::Relaxed) + UNPACED_LEAD {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
         if spec.paced && !waiting_for_stall && cycle.is_multiple_of(10) {
             let now = now_ns();
             if time_ns > now {
@@ -365,14 +377,7 @@ pub fn record_run(dir: &Path, spec: &Spec) -> Truth {
             refused_since_stall += 1;
             truth.dropped += 1;
         } else {
-            // Unpaced runs: the writer fell behind; wait for room (nothing is dropped).
-            let mut tries = 0;
-            while !rings.push_state(&s) {
-                std::thread::sleep(Duration::from_millis(1));
-                tries += 1;
-                assert!(tries < 10_000, "the recorder stopped draining");
-            }
-            truth.states.push(s);
+            panic!("state ring full at cycle {cycle} outside the planned stall");
         }
         if spec.can {
             for k in 0..FRAMES_PER_CYCLE {
@@ -394,12 +399,7 @@ pub fn record_run(dir: &Path, spec: &Spec) -> Truth {
                     len: if k == 12 { 0 } else { 8 },
                     data: [k as u8, (cycle & 0xff) as u8, 0x37, 0x06, 0, 0, 0, 0],
                 };
-                let mut tries = 0;
-                while !rings.push_can(&f) {
-                    std::thread::sleep(Duration::from_millis(1));
-                    tries += 1;
-                    assert!(tries < 10_000, "the recorder stopped draining CAN");
-                }
+                assert!(rings.push_can(&f), "CAN ring full at cycle {cycle}");
                 truth.frames += 1;
             }
         }
