@@ -16,7 +16,9 @@ use crate::record::{MAX_DRIVES, MAX_TUBES};
 /// `{sec, nsec}`.
 #[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
 pub struct Time {
+    #[serde(default)]
     pub sec: u64,
+    #[serde(default)]
     pub nsec: u32,
 }
 
@@ -101,7 +103,9 @@ where
 
 #[derive(Debug, Clone, Copy, Default, Deserialize)]
 pub struct Joints {
+    #[serde(default)]
     pub translation_mm: Fixed<Num, MAX_TUBES>,
+    #[serde(default)]
     pub rotation_rad: Fixed<Num, MAX_TUBES>,
 }
 
@@ -430,6 +434,30 @@ mod tests {
         assert_eq!(p.drives.items[1].node, 7);
         assert_eq!(p.drives.items[1].state.as_str(), "operation_enabled");
         assert_eq!(p.drives.items[1].position, -123_456);
+    }
+
+    #[test]
+    fn states_with_unknown_or_missing_fields_still_parse() {
+        // A newer daemon may add fields; an older one may lack some.
+        let json = br#"{"cycle":9,"mode":"jog","extra":{"a":[1,2]},"measured":{"translation_mm":[1.5,null]},"lateness_ns":-3}"#;
+        let p = parse_state(json).unwrap();
+        assert_eq!((p.cycle, p.lateness_ns, &*p.mode), (9, -3, "jog"));
+        assert_eq!(p.measured.translation_mm.len, 2);
+        assert!(p.measured.translation_mm.items[1].0.is_nan());
+        assert_eq!(p.commanded.translation_mm.len, 0);
+        assert!(p.stability_margin.is_nan());
+        assert_eq!(p.drives.len, 0);
+        // More entries than the fixed arrays hold are cut, not an error.
+        let long =
+            br#"{"cycle":1,"measured":{"translation_mm":[1,2,3,4,5,6,7,8],"rotation_rad":[]}}"#;
+        assert_eq!(
+            parse_state(long).unwrap().measured.translation_mm.len,
+            MAX_TUBES
+        );
+        assert!(
+            parse_state(br#"{"mode":"hold"}"#).is_err(),
+            "a state needs its cycle"
+        );
     }
 
     #[test]

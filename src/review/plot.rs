@@ -276,7 +276,12 @@ pub fn lateness_svg(data: &PlotData) -> Result<String, ReviewError> {
                     }),
             )
             .map_err(err("lateness"))?;
-        for (q, name) in [(0.5, "p50"), (0.99, "p99"), (0.999, "p99.9")] {
+        // Labels at staggered heights (log axis) so close percentiles stay readable.
+        for (q, name, height) in [
+            (0.5, "p50", 1.5),
+            (0.99, "p99", 0.45),
+            (0.999, "p99.9", 0.14),
+        ] {
             let x = super::analysis::percentile(v, q);
             chart
                 .draw_series(LineSeries::new(
@@ -286,8 +291,8 @@ pub fn lateness_svg(data: &PlotData) -> Result<String, ReviewError> {
                 .map_err(err("lateness"))?;
             chart
                 .draw_series(std::iter::once(Text::new(
-                    format!("{name} {x:.0} us"),
-                    (x, top * 1.4),
+                    format!(" {name} {x:.0} us"),
+                    (x, (top * height).max(1.0)),
                     (FONT, 13).into_font().color(&FAULT),
                 )))
                 .map_err(err("lateness"))?;

@@ -310,10 +310,22 @@ impl fmt::Display for Summary {
             "  wake-up lateness us: p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  (mean {:.1})",
             l.p50, l.p99, l.p99_9, l.max, l.mean
         )?;
+        write!(
+            f,
+            "  overruns: {} cycle jumps, {} cycles missing",
+            t.cycle_jumps, t.missing_cycles
+        )?;
+        let dropped = self.health.recorder.map_or(0, |r| r.state_dropped);
+        if dropped > 0 && t.missing_cycles > 0 {
+            write!(
+                f,
+                " (the recorder dropped {dropped} state records of the run: up to that many are not overruns)"
+            )?;
+        }
         writeln!(
             f,
-            "  overruns: {} cycle jumps, {} cycles missing; {} cycles woke more than a period late",
-            t.cycle_jumps, t.missing_cycles, t.late_by_more_than_a_period
+            "; {} cycles woke more than a period late",
+            t.late_by_more_than_a_period
         )?;
         writeln!(f)?;
         writeln!(f, "TRACKING (commanded - measured)")?;
