@@ -129,6 +129,41 @@ fn tracking_error_per_axis_and_at_the_tip() {
 }
 
 #[test]
+fn tracking_per_mode() {
+    let truth = &run().truth;
+    let s = review(&truth.path, &ReviewOptions::default())
+        .unwrap()
+        .summary;
+    let names: Vec<&str> = s.by_mode.iter().map(|m| m.mode.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "disabled",
+            "homing",
+            "hold",
+            "move_tip",
+            "fault",
+            "move_joints"
+        ]
+    );
+    for m in &s.by_mode {
+        let in_mode: Vec<_> = truth.states.iter().filter(|st| st.mode == m.mode).collect();
+        assert_eq!(m.cycles, in_mode.len() as u64, "{}", m.mode);
+        assert!(close(m.seconds, in_mode.len() as f64 * 0.002, 1e-9));
+        let (rms, max) = rms_max(in_mode.iter().map(|st| {
+            let (a, b) = (st.tip_target.position_mm, st.tip_measured.position_mm);
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+        }));
+        assert!(close(m.tip_position_rms_mm, rms, 1e-9), "{}", m.mode);
+        assert!(close(m.tip_position_max_mm, max, 1e-12), "{}", m.mode);
+        let (rms, _) = rms_max(in_mode.iter().flat_map(|st| {
+            (0..TUBES).map(|i| st.commanded.translation_mm[i] - st.measured.translation_mm[i])
+        }));
+        assert!(close(m.translation_rms_mm, rms, 1e-9), "{}", m.mode);
+    }
+}
+
+#[test]
 fn ik_and_margins() {
     let truth = &run().truth;
     let s = review(&truth.path, &ReviewOptions::default())

@@ -75,6 +75,15 @@ impl Extreme {
     }
 }
 
+/// Tracking in one mode.
+#[derive(Debug, Clone, Copy, Default)]
+struct ModeAccumulator {
+    cycles: u64,
+    tip: ErrorStats,
+    translation: ErrorStats,
+    rotation: ErrorStats,
+}
+
 /// Per-channel sequence bookkeeping.
 #[derive(Debug, Clone, Default)]
 struct SequenceTrack {
@@ -309,6 +318,8 @@ pub struct Analyzer {
     stability_min: Extreme,
     strain_max: Extreme,
     modes: Vec<ModeSegment>,
+    /// Per mode name, in order of first appearance.
+    mode_stats: Vec<(String, ModeAccumulator)>,
     events: Vec<(u64, EventEntry)>,
     commands: Vec<(u64, CommandEntry)>,
     recorder: Option<RecorderStats>,
@@ -347,6 +358,7 @@ impl Analyzer {
             stability_min: Extreme::default(),
             strain_max: Extreme::default(),
             modes: Vec::new(),
+            mode_stats: Vec::new(),
             events: Vec::new(),
             commands: Vec::new(),
             recorder: None,
@@ -449,6 +461,28 @@ impl Analyzer {
         let dp =
             ((pt[0] - pm[0]).powi(2) + (pt[1] - pm[1]).powi(2) + (pt[2] - pm[2]).powi(2)).sqrt();
         self.tip_pos.add(t, dp);
+        let k = match self.mode_stats.iter().rposition(|(m, _)| *m == s.mode) {
+            Some(k) => k,
+            None => {
+                self.mode_stats
+                    .push((s.mode.to_string(), ModeAccumulator::default()));
+                self.mode_stats.len() - 1
+            }
+        };
+        let acc = &mut self.mode_stats[k].1;
+        acc.cycles += 1;
+        acc.tip.add(t, dp);
+        for i in 0..n {
+            acc.translation.add(
+                t,
+                s.commanded.translation_mm.items[i].0 - s.measured.translation_mm.items[i].0,
+            );
+            acc.rotation.add(
+                t,
+                (s.commanded.rotation_rad.items[i].0 - s.measured.rotation_rad.items[i].0)
+                    .to_degrees(),
+            );
+        }
         self.tip_rot.add(
             t,
             quaternion_angle_deg(
@@ -743,6 +777,19 @@ impl Analyzer {
             ik,
             margins,
             modes: self.modes,
+            by_mode: self
+                .mode_stats
+                .iter()
+                .map(|(mode, a)| ModeStats {
+                    mode: mode.clone(),
+                    cycles: a.cycles,
+                    seconds: a.cycles as f64 * period_ns.unwrap_or(0.0) * 1e-9,
+                    tip_position_rms_mm: a.tip.rms(),
+                    tip_position_max_mm: a.tip.max,
+                    translation_rms_mm: a.translation.rms(),
+                    rotation_rms_deg: a.rotation.rms(),
+                })
+                .collect(),
             events,
             commands: self.commands.into_iter().map(|c| c.1).collect(),
             health,

@@ -266,7 +266,7 @@ pub fn page(s: &Summary, svgs: &[(&'static str, String)]) -> String {
         "<tr><td>tip position</td><td class=\"n\">{:.4} mm</td><td class=\"n\">{:.4} mm</td>\
          <td class=\"n\">{} s</td><td class=\"n\">{}</td></tr>\
          <tr><td>tip orientation</td><td class=\"n\">{:.4} deg</td><td class=\"n\">{:.4} deg</td>\
-         <td></td><td class=\"n\">{}</td></tr></table></section>",
+         <td></td><td class=\"n\">{}</td></tr></table>",
         tip.position_rms_mm,
         tip.position_max_mm,
         num(tip.position_max_at_s, 3),
@@ -275,6 +275,27 @@ pub fn page(s: &Summary, svgs: &[(&'static str, String)]) -> String {
         tip.orientation_max_deg,
         tip.samples
     );
+
+    h.push_str(
+        "<h2>Per mode</h2><table><tr><th>mode</th><th>cycles</th><th>time</th>\
+         <th>tip RMS</th><th>tip max</th><th>translation RMS</th><th>rotation RMS</th></tr>",
+    );
+    for m in &s.by_mode {
+        let _ = write!(
+            h,
+            "<tr><td>{}</td><td class=\"n\">{}</td><td class=\"n\">{:.3} s</td>\
+             <td class=\"n\">{:.4} mm</td><td class=\"n\">{:.4} mm</td>\
+             <td class=\"n\">{:.4} mm</td><td class=\"n\">{:.4} deg</td></tr>",
+            escape(&m.mode),
+            m.cycles,
+            m.seconds,
+            m.tip_position_rms_mm,
+            m.tip_position_max_mm,
+            m.translation_rms_mm,
+            m.rotation_rms_deg
+        );
+    }
+    h.push_str("</table></section>");
 
     // Modes.
     h.push_str("<section id=\"modes\"><h2>Modes</h2>");

@@ -21,6 +21,8 @@ pub struct Summary {
     pub margins: Margins,
     /// Mode segments in time order, from the states.
     pub modes: Vec<ModeSegment>,
+    /// Tracking per mode (the tip target means most in the moving modes).
+    pub by_mode: Vec<ModeStats>,
     /// Every event (`/cannula/events`) in the window, in time order.
     pub events: Vec<EventEntry>,
     /// Every operator command in the window, in time order.
@@ -146,6 +148,21 @@ pub struct ModeSegment {
     pub to_s: f64,
     pub first_cycle: u64,
     pub cycles: u64,
+}
+
+/// Time spent in a mode and the tracking there.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModeStats {
+    pub mode: String,
+    pub cycles: u64,
+    /// Cycles times the nominal period.
+    pub seconds: f64,
+    pub tip_position_rms_mm: f64,
+    pub tip_position_max_mm: f64,
+    /// Over every tube's translation.
+    pub translation_rms_mm: f64,
+    /// Over every tube's rotation.
+    pub rotation_rms_deg: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -386,6 +403,30 @@ impl fmt::Display for Summary {
                 f,
                 "  {:>9.3} .. {:>9.3} s  {:<12} {} cycles from #{}",
                 s.from_s, s.to_s, s.mode, s.cycles, s.first_cycle
+            )?;
+        }
+        writeln!(
+            f,
+            "  {:<12} {:>9} {:>9}  {:>12} {:>12}  {:>14} {:>14}",
+            "per mode",
+            "cycles",
+            "seconds",
+            "tip rms mm",
+            "tip max mm",
+            "transl rms mm",
+            "rot rms deg"
+        )?;
+        for m in &self.by_mode {
+            writeln!(
+                f,
+                "  {:<12} {:>9} {:>9.3}  {:>12.4} {:>12.4}  {:>14.4} {:>14.4}",
+                m.mode,
+                m.cycles,
+                m.seconds,
+                m.tip_position_rms_mm,
+                m.tip_position_max_mm,
+                m.translation_rms_mm,
+                m.rotation_rms_deg
             )?;
         }
         writeln!(f)?;
