@@ -419,7 +419,7 @@ impl Analyzer {
     }
 
     fn add_state(&mut self, t: u64, data: &[u8]) -> Result<(), serde_json::Error> {
-        let s = messages::parse_state(data)?;
+        let s = messages::parse_state_core(data)?;
         self.cycles += 1;
         if self.first.is_none() {
             self.first = Some((s.cycle, t));

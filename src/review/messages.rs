@@ -242,9 +242,11 @@ impl<'de> Deserialize<'de> for ShortStr {
     }
 }
 
-/// `/cannula/state`: one control cycle.
+/// `/cannula/state`: one control cycle. `D` is how the drives are read: in full (the default,
+/// for CSV) or skipped ([`StateCore`], for the summary: it parses faster).
 #[derive(Debug, Clone, Deserialize)]
-pub struct State<'a> {
+#[serde(bound(deserialize = "D: Deserialize<'de> + Default"))]
+pub struct State<'a, D = Fixed<Drive, MAX_DRIVES>> {
     pub cycle: u64,
     #[serde(default)]
     pub timestamp: Time,
@@ -267,14 +269,17 @@ pub struct State<'a> {
     #[serde(deserialize_with = "nan_if_null", default = "nan")]
     pub max_strain: f64,
     #[serde(default)]
-    pub drives: Fixed<Drive, MAX_DRIVES>,
+    pub drives: D,
 }
+
+/// A state without its drives.
+pub type StateCore<'a> = State<'a, serde::de::IgnoredAny>;
 
 fn unknown_mode() -> Cow<'static, str> {
     Cow::Borrowed("unknown")
 }
 
-impl State<'_> {
+impl<D> State<'_, D> {
     pub fn tubes(&self) -> usize {
         self.measured
             .translation_mm
@@ -285,6 +290,11 @@ impl State<'_> {
 
 /// Parses a state (the mode name is borrowed from `data` unless it holds JSON escapes).
 pub fn parse_state(data: &[u8]) -> Result<State<'_>, serde_json::Error> {
+    serde_json::from_slice(data)
+}
+
+/// Parses a state without its drives.
+pub fn parse_state_core(data: &[u8]) -> Result<StateCore<'_>, serde_json::Error> {
     serde_json::from_slice(data)
 }
 

@@ -52,11 +52,6 @@ pub enum ReviewError {
     },
     #[error("{path} is not an MCAP file (bad magic)")]
     NotMcap { path: PathBuf },
-    #[error("cannot read the MCAP records of {path}: {source}")]
-    Mcap {
-        path: PathBuf,
-        source: mcap::McapError,
-    },
     #[error("`--{option}`: no mark matches \"{text}\" (marks in this run: {available})")]
     UnknownMark {
         option: &'static str,

@@ -1,15 +1,15 @@
 //! Linear reading of a recording, finished or cut short by a crash.
 //!
-//! The whole file is read once from start to end (the `mcap` crate's chunk-flattening reader
-//! with `IgnoreEndMagic`), so a `NAME.mcap.partial` with no summary and a half-written last
+//! The whole file is read once from start to end (the `mcap` crate's sans-IO linear reader,
+//! end magic optional), so a `NAME.mcap.partial` with no summary and a half-written last
 //! chunk reads exactly like a finished file up to its cut. Channels and metadata are collected
 //! as they appear; each message is handed to a callback with its topic already resolved.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use mcap::read::{ChunkFlattener, Options};
 use mcap::records::{MessageHeader, Record};
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use super::ReviewError;
 use crate::record::topics;
@@ -109,16 +109,32 @@ pub fn read(
         bytes: buf.len() as u64,
         ..FileInfo::default()
     };
-    let reader = ChunkFlattener::new_with_options(buf, Options::IgnoreEndMagic.into()).map_err(
-        |source| ReviewError::Mcap {
-            path: path.to_path_buf(),
-            source,
-        },
-    )?;
+    // The sans-IO reader hands out each record borrowed from its own buffer (chunks are
+    // decompressed there), so no message is copied on its way to the callback.
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_record_length_limit(buf.len()),
+    );
+    let mut rest = buf;
     // Channel ids are small integers assigned in order: index a vector by them.
     let mut by_id: Vec<Option<usize>> = Vec::new();
-    for record in reader {
-        let record = match record {
+    while let Some(event) = reader.next_event() {
+        let (opcode, data) = match event {
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+                continue;
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => (opcode, data),
+            Err(e) => {
+                info.stopped_by = Some(e.to_string());
+                break;
+            }
+        };
+        let record = match mcap::parse_record(opcode, data) {
             Ok(r) => r,
             Err(e) => {
                 info.stopped_by = Some(e.to_string());
