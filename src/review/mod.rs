@@ -140,8 +140,7 @@ const DEFAULT_SHAPES: usize = 5;
 
 /// Reviews the recording at `path` (finished `.mcap` or crashed `.mcap.partial`).
 pub fn review(path: &Path, options: &ReviewOptions) -> Result<Review, ReviewError> {
-    let buf = reader::load(path)?;
-    review_bytes(path, &buf, options)
+    review_source(path, reader::Source::File(path), options)
 }
 
 /// Reviews a recording already in memory (`path` names it in the summary).
@@ -150,11 +149,19 @@ pub fn review_bytes(
     buf: &[u8],
     options: &ReviewOptions,
 ) -> Result<Review, ReviewError> {
+    review_source(path, reader::Source::Bytes(buf), options)
+}
+
+fn review_source(
+    path: &Path,
+    source: reader::Source<'_>,
+    options: &ReviewOptions,
+) -> Result<Review, ReviewError> {
     // Marks can lie anywhere in the file: find them first, only when a bound names one.
     let uses_marks =
         matches!(options.from, Some(Bound::Mark(_))) || matches!(options.to, Some(Bound::Mark(_)));
     let marks = if uses_marks {
-        Some(scan_marks(path, buf)?)
+        Some(scan_marks(path, source)?)
     } else {
         None
     };
@@ -165,7 +172,7 @@ pub fn review_bytes(
         pending: Vec::new(),
         state: None,
     };
-    let info = reader::read(path, buf, |m| pass.message(m))?;
+    let info = reader::read(path, source, |m| pass.message(m))?;
     if pass.state.is_none() {
         // No control cycle at all: time 0 is the first message.
         let origin = pass.pending.iter().map(|p| p.1.log_time).min().unwrap_or(0);
@@ -198,10 +205,10 @@ struct Marks {
     origin_ns: Option<u64>,
 }
 
-fn scan_marks(path: &Path, buf: &[u8]) -> Result<Marks, ReviewError> {
+fn scan_marks(path: &Path, source: reader::Source<'_>) -> Result<Marks, ReviewError> {
     let mut marks = Vec::new();
     let mut origin_ns = None;
-    reader::read(path, buf, |m| {
+    reader::read(path, source, |m| {
         match m.channel.kind {
             Topic::State if origin_ns.is_none() => origin_ns = Some(m.header.log_time),
             Topic::Events => {

@@ -6,6 +6,8 @@
 //! as they appear; each message is handed to a callback with its topic already resolved.
 
 use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 use mcap::records::{MessageHeader, Record};
@@ -80,33 +82,62 @@ pub struct FileInfo {
     pub messages: u64,
 }
 
-/// Reads `path` into memory (recordings are compressed: a ten-minute run is tens of MB).
-pub fn load(path: &Path) -> Result<Vec<u8>, ReviewError> {
-    let buf = std::fs::read(path).map_err(|source| ReviewError::Read {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    if !buf.starts_with(mcap::MAGIC) {
-        return Err(ReviewError::NotMcap {
-            path: path.to_path_buf(),
-        });
-    }
-    Ok(buf)
+/// Where a recording is read from: its file (streamed, so memory stays flat however long the
+/// run) or bytes already in memory.
+#[derive(Debug, Clone, Copy)]
+pub enum Source<'a> {
+    File(&'a Path),
+    Bytes(&'a [u8]),
 }
 
-/// Streams every message of `buf` through `on_message`, in file order.
+impl<'a> Source<'a> {
+    /// Opens the recording after checking its magic; returns the byte stream and its length.
+    pub fn open(&self, path: &Path) -> Result<(Box<dyn Read + 'a>, u64), ReviewError> {
+        let read_err = |source| ReviewError::Read {
+            path: path.to_path_buf(),
+            source,
+        };
+        let not_mcap = || ReviewError::NotMcap {
+            path: path.to_path_buf(),
+        };
+        match *self {
+            Source::Bytes(buf) => {
+                if !buf.starts_with(mcap::MAGIC) {
+                    return Err(not_mcap());
+                }
+                Ok((Box::new(buf), buf.len() as u64))
+            }
+            Source::File(file) => {
+                let mut f = File::open(file).map_err(read_err)?;
+                let len = f.metadata().map_err(read_err)?.len();
+                let mut magic = [0u8; 8];
+                let got = f.read(&mut magic).map_err(read_err)?;
+                if got < magic.len() && f.read_exact(&mut magic[got..]).is_err()
+                    || magic[..] != mcap::MAGIC[..]
+                {
+                    return Err(not_mcap());
+                }
+                f.seek(SeekFrom::Start(0)).map_err(read_err)?;
+                Ok((Box::new(BufReader::with_capacity(1 << 20, f)), len))
+            }
+        }
+    }
+}
+
+/// Streams every message of the recording through `on_message`, in file order.
 ///
 /// Reading stops quietly at the first unreadable record (the cut of a crashed recording): the
 /// returned [`FileInfo`] says where and why. An error from the callback stops reading and is
 /// returned.
 pub fn read(
     path: &Path,
-    buf: &[u8],
+    source: Source<'_>,
     mut on_message: impl FnMut(Msg<'_>) -> Result<(), ReviewError>,
 ) -> Result<FileInfo, ReviewError> {
+    let (mut input, bytes) = source.open(path)?;
     let mut info = FileInfo {
         path: path.to_path_buf(),
-        bytes: buf.len() as u64,
+        bytes,
         ..FileInfo::default()
     };
     // The sans-IO reader hands out each record borrowed from its own buffer (chunks are
@@ -114,18 +145,21 @@ pub fn read(
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
             .with_skip_end_magic(true)
-            .with_record_length_limit(buf.len()),
+            .with_record_length_limit(usize::try_from(bytes).unwrap_or(usize::MAX)),
     );
-    let mut rest = buf;
     // Channel ids are small integers assigned in order: index a vector by them.
     let mut by_id: Vec<Option<usize>> = Vec::new();
     while let Some(event) = reader.next_event() {
         let (opcode, data) = match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
-                let n = need.min(rest.len());
-                reader.insert(n).copy_from_slice(&rest[..n]);
+                // 0 bytes read means the end of the file (a cut file ends mid-record).
+                let n = read_some(&mut input, reader.insert(need)).map_err(|source| {
+                    ReviewError::Read {
+                        path: path.to_path_buf(),
+                        source,
+                    }
+                })?;
                 reader.notify_read(n);
-                rest = &rest[n..];
                 continue;
             }
             Ok(LinearReadEvent::Record { opcode, data }) => (opcode, data),
@@ -179,4 +213,14 @@ pub fn read(
         }
     }
     Ok(info)
+}
+
+/// One `read`, retried on interruption.
+fn read_some(input: &mut dyn Read, dst: &mut [u8]) -> std::io::Result<usize> {
+    loop {
+        match input.read(dst) {
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            r => return r,
+        }
+    }
 }
