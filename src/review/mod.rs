@@ -15,7 +15,7 @@
 //!
 //! let r = review("runs/2026-12-14T09-52-09Z.mcap".as_ref(), &ReviewOptions::default()).unwrap();
 //! println!("{}", r.summary);
-//! std::fs::write("report.html", cannula::review::html::report(&r)).unwrap();
+//! std::fs::write("report.html", cannula::review::html::report(&r).unwrap()).unwrap();
 //! ```
 
 pub mod analysis;
