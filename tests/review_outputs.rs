@@ -216,6 +216,33 @@ fn csv_files_have_one_row_per_message_and_one_column_per_field() {
             "{f}"
         );
     }
+
+    // A window exports only its rows.
+    let part = r.out.join("csv-window");
+    cannula(&[
+        "review",
+        s(&r.truth.path),
+        "--csv",
+        s(&part),
+        "--from",
+        "1",
+        "--to",
+        "2",
+    ]);
+    let state = std::fs::read_to_string(part.join("state.csv")).unwrap();
+    let cycles: Vec<u64> = state
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(2).unwrap().parse().unwrap())
+        .collect();
+    let expect: Vec<u64> = r
+        .truth
+        .states
+        .iter()
+        .map(|st| st.cycle)
+        .filter(|c| (500..=1000).contains(c))
+        .collect();
+    assert_eq!(cycles, expect);
 }
 
 /// Chromium's binary, if installed.
@@ -278,7 +305,14 @@ fn html_report_is_self_contained_and_renders_its_plots_in_chromium() {
         if std::env::var("CANNULA_REQUIRE_CHROMIUM").as_deref() == Ok("1") {
             panic!("CANNULA_REQUIRE_CHROMIUM=1 but chromium is not installed (apt-get install -y chromium)");
         }
-        eprintln!("SKIPPED: chromium is not installed, the report was not rendered (apt-get install -y chromium; CANNULA_REQUIRE_CHROMIUM=1 makes this a failure)");
+        // Written to the process's stderr directly: the test harness does not capture it, so
+        // the skip shows in a plain `cargo test`.
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED: chromium is not installed, the HTML report was not rendered \
+             (apt-get install -y chromium; CANNULA_REQUIRE_CHROMIUM=1 makes this a failure)"
+        );
         return;
     };
     let profile = tempfile::tempdir().unwrap();
