@@ -437,3 +437,59 @@ fn not_a_recording_is_a_named_error() {
     let missing = review(&dir.path().join("none.mcap"), &ReviewOptions::default()).unwrap_err();
     assert!(matches!(missing, ReviewError::Read { .. }));
 }
+
+#[test]
+fn a_file_with_no_control_cycles_reviews_without_failing() {
+    // Another program's MCAP: an unknown topic and one log message, no /cannula/state.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("other.mcap");
+    {
+        let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+        let mut w = mcap::WriteOptions::new().create(file).unwrap();
+        let other = w
+            .add_channel(0, "/other/thing", "json", &Default::default())
+            .unwrap();
+        let log = w
+            .add_channel(0, "/cannula/events", "json", &Default::default())
+            .unwrap();
+        for (seq, t) in [(1u32, 5_000_000_000u64), (2, 6_000_000_000)] {
+            let header = mcap::records::MessageHeader {
+                channel_id: other,
+                sequence: seq,
+                log_time: t,
+                publish_time: t,
+            };
+            w.write_to_known_channel(&header, br#"{"v":1}"#).unwrap();
+        }
+        let header = mcap::records::MessageHeader {
+            channel_id: log,
+            sequence: 1,
+            log_time: 5_500_000_000,
+            publish_time: 5_500_000_000,
+        };
+        let msg = br#"{"timestamp":{"sec":5,"nsec":500000000},"level":3,"message":"hello","name":"x","file":"","line":0}"#;
+        w.write_to_known_channel(&header, msg).unwrap();
+        w.finish().unwrap();
+    }
+    let r = review(&path, &ReviewOptions::default()).unwrap();
+    // The report still renders, its plots saying there is nothing to draw.
+    let page = cannula::review::html::report(&r).unwrap();
+    assert_eq!(page.matches("no data in this window").count(), 4);
+    let s = r.summary;
+    assert_eq!(s.timing.cycles, 0);
+    assert!(s.tracking.is_empty());
+    assert_eq!(
+        s.window.origin_ns, 5_000_000_000,
+        "time 0 is the first message"
+    );
+    assert_eq!(s.events.len(), 1);
+    assert!(close(s.events[0].t_s, 0.5, 1e-12));
+    let other = s
+        .health
+        .topics
+        .iter()
+        .find(|t| t.topic == "/other/thing")
+        .unwrap();
+    assert_eq!(other.messages, 2);
+    assert!(s.to_string().contains("0 cycles"));
+}
