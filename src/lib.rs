@@ -11,6 +11,7 @@
 //! - [`sim`]: simulated CiA 402 drives for tests and the built-in simulator.
 //! - [`record`]: MCAP recording of runs (writer thread, loop-side rings) and crash recovery.
 //! - [`server`]: the operator interface (JSON lines over a Unix socket and loopback TCP).
+//! - [`review`]: post-run review of a recording (summary, plots, HTML report, CSV export).
 //! - [`cli`]: the subcommands' implementations behind the thin `cannula` binary.
 
 pub mod can;
@@ -23,4 +24,5 @@ pub mod drives;
 pub mod kinematics;
 pub mod record;
 pub mod server;
+pub mod review;
 pub mod sim;

@@ -30,6 +30,8 @@ enum Command {
     Recover(cannula::cli::recover::RecoverArgs),
     /// Operator client: talk to a running daemon (status, moves, jog, watch, raw).
     Ctl(cannula::cli::ctl::CtlArgs),
+    /// Review a recorded run: summary, plots, HTML report, CSV export.
+    Review(cannula::cli::review::ReviewArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -57,5 +59,6 @@ fn main() -> anyhow::Result<()> {
         Command::Drives(args) => cannula::cli::drives::run(args),
         Command::Recover(args) => cannula::cli::recover::run(args),
         Command::Ctl(args) => cannula::cli::ctl::run(args),
+        Command::Review(args) => cannula::cli::review::run(args),
     }
 }

@@ -6,4 +6,5 @@ pub mod drives;
 pub mod kin;
 pub mod recover;
 pub mod run;
+pub mod review;
 pub mod sim;
