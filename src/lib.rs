@@ -23,6 +23,6 @@ pub mod control;
 pub mod drives;
 pub mod kinematics;
 pub mod record;
-pub mod server;
 pub mod review;
+pub mod server;
 pub mod sim;

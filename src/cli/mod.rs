@@ -5,6 +5,6 @@ pub mod ctl;
 pub mod drives;
 pub mod kin;
 pub mod recover;
-pub mod run;
 pub mod review;
+pub mod run;
 pub mod sim;
