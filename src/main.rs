@@ -8,6 +8,9 @@ struct Cli {
     /// Log filter (overrides RUST_LOG), e.g. "info" or "cannula=debug".
     #[arg(long, global = true)]
     log_level: Option<String>,
+    /// Log format on stderr: readable lines for people, or one JSON object per line.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Human)]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
 }
@@ -34,22 +37,31 @@ enum Command {
     Review(cannula::cli::review::ReviewArgs),
 }
 
-fn init_tracing(level: Option<&str>) {
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    Human,
+    Json,
+}
+
+fn init_tracing(level: Option<&str>, format: LogFormat) {
     use tracing_subscriber::EnvFilter;
     let filter = match level {
         Some(l) => EnvFilter::new(l),
         None => EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
     };
     // Logs go to stderr: stdout carries the JSON lines of the kin commands.
-    tracing_subscriber::fmt()
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Human => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    init_tracing(cli.log_level.as_deref());
+    init_tracing(cli.log_level.as_deref(), cli.log_format);
     match cli.command {
         Command::Kin(args) => cannula::cli::kin::run(args),
         Command::Run(args) => cannula::cli::run::run(args),
