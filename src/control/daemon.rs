@@ -187,6 +187,7 @@ impl Daemon {
             rates,
             jerk,
             home,
+            seeds: model.seed_table(4096),
         };
         let (handle, pump) = LoopHandle::new(
             HandleRings {

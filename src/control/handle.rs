@@ -52,6 +52,8 @@ pub struct Planning {
     pub rates: JointRateLimits,
     pub jerk: [f64; MAX_JOINTS],
     pub home: Joints,
+    /// Seeds for solving a target from scratch (is it reachable at all?), built once.
+    pub seeds: crate::kinematics::ik::SeedTable,
 }
 
 struct Shared {
@@ -216,6 +218,8 @@ impl LoopHandle {
         // Walking the path with IK takes a few ms for a long path: keep it off the runtime.
         let checked = tokio::task::spawn_blocking(move || {
             let p = &shared.planning;
+            p.safety
+                .check_target_reachable(&p.model, &target, &p.seeds)?;
             p.safety.precheck_tip_path(
                 &p.model,
                 &path,

@@ -123,6 +123,12 @@ pub enum Violation {
 pub enum Refusal {
     #[error("the target is not reachable: the closest configuration is {error_mm:.3} mm away")]
     Unreachable { error_mm: f64 },
+    #[error(
+        "the straight path leaves the workspace at {fraction:.0} % of the way: the tip cannot \
+         follow the line there (it would be {off_mm:.3} mm off it)",
+        fraction = 100.0 * .s
+    )]
+    LeavesWorkspace { s: f64, off_mm: f64 },
     #[error("the path leaves the safe set at {fraction:.0} % of the way: {violation}", fraction = 100.0 * .s)]
     PathUnsafe { s: f64, violation: Violation },
     #[error("the target leaves the safe set: {0}")]
@@ -254,8 +260,9 @@ impl Safety {
             }
             let off = path.distance_from_line(&ik.solution.position());
             if off > self.config.ik_divergence_mm {
-                // Part of the line is outside the workspace even if the end may not be.
-                return Err(Refusal::Unreachable { error_mm: off });
+                // Part of the line is outside the workspace (or beyond the branch the tubes
+                // are on), even where its end may be reachable.
+                return Err(Refusal::LeavesWorkspace { s, off_mm: off });
             }
             self.check_configuration(model, &ik.joints, &ik.solution)
                 .map_err(|violation| {
@@ -269,6 +276,29 @@ impl Safety {
             theta[..joints.n].copy_from_slice(ik.solution.theta());
         }
         Ok(joints)
+    }
+
+    /// Whether the end of a motion is reachable at all, from the best of a table of seeds
+    /// (the path check then tells whether the straight line to it can be followed).
+    pub fn check_target_reachable(
+        &self,
+        model: &Model,
+        target: &crate::kinematics::IkTarget,
+        seeds: &crate::kinematics::ik::SeedTable,
+    ) -> Result<(), Refusal> {
+        let ik = model
+            .inverse_cold(target, seeds, &IkOptions::default())
+            .map_err(|source| Refusal::Kinematics { s: 1.0, source })?;
+        let reached = ik.position_error_mm <= self.config.reach_tolerance_mm
+            && ik.direction_error_rad <= self.config.reach_tolerance_rad
+            && ik.roll_error_rad <= self.config.reach_tolerance_rad;
+        if reached {
+            Ok(())
+        } else {
+            Err(Refusal::Unreachable {
+                error_mm: ik.position_error_mm,
+            })
+        }
     }
 
     /// Samples a planned joint trajectory and checks each point (limits, strain, stability).
@@ -369,7 +399,22 @@ mod tests {
         let err = safety
             .precheck_tip_path(&model, &path, &q, sol.theta(), &IkOptions::default())
             .unwrap_err();
-        assert!(matches!(err, Refusal::Unreachable { .. }), "{err}");
+        assert!(matches!(err, Refusal::LeavesWorkspace { .. }), "{err}");
+        let seeds = model.seed_table(512);
+        match safety.check_target_reachable(&model, &goal, &seeds) {
+            Err(Refusal::Unreachable { error_mm }) => {
+                assert!(error_mm > 500.0, "900 mm out is far: {error_mm}")
+            }
+            other => panic!("expected unreachable, got {other:?}"),
+        }
+        let near = IkTarget {
+            position_mm: sol.position() + Vector3::new(1.0, 0.0, 0.0),
+            direction: None,
+            roll_rad: None,
+        };
+        safety
+            .check_target_reachable(&model, &near, &seeds)
+            .unwrap();
     }
 
     #[test]
