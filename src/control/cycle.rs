@@ -1180,13 +1180,12 @@ impl ControlCycle {
             record.commanded.rotation_rad[i] = self.commanded.alpha_rad[i];
         }
         record.tip_measured = pose(&tip_position, &tip_rotation);
-        record.tip_target = match &self.target_tip {
-            Some((p, r)) => pose(p, r),
-            None => pose(
-                &self.commanded_tip.translation.vector,
-                &self.commanded_tip.rotation,
-            ),
-        };
+        // The pose commanded this cycle (the path point, not the motion's final goal), so that
+        // review's tip tracking error is measured against where the tip should be now.
+        record.tip_target = pose(
+            &self.commanded_tip.translation.vector,
+            &self.commanded_tip.rotation,
+        );
         record.ik_iterations = self.ik_iterations;
         record.ik_residual = self.ik_residual;
         if let Some(s) = &self.measured_solution {
