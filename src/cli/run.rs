@@ -38,15 +38,19 @@ pub struct RunArgs {
     pub no_realtime: bool,
 }
 
-fn load(path: &PathBuf) -> anyhow::Result<(Config, String)> {
+fn load(path: &PathBuf) -> anyhow::Result<(Config, String, Vec<String>)> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read the configuration {}", path.display()))?;
     let (config, warnings) =
         Config::from_toml_str(&text).with_context(|| format!("in {}", path.display()))?;
-    for w in warnings {
-        tracing::warn!("{}: {w}", path.display());
+    let warnings: Vec<String> = warnings
+        .iter()
+        .map(|w| format!("{}: {w}", path.display()))
+        .collect();
+    for w in &warnings {
+        tracing::warn!("{w}");
     }
-    Ok((config, text))
+    Ok((config, text, warnings))
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
@@ -80,7 +84,7 @@ async fn shutdown_signal() {
 }
 
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
-    let (mut config, text) = load(&args.config)?;
+    let (mut config, text, warnings) = load(&args.config)?;
     if let Some(socket) = args.socket {
         config.server.socket_path = socket;
     }
@@ -93,6 +97,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         simulate: args.sim,
         record: !args.no_record,
         realtime: !args.no_realtime,
+        warnings,
     };
     runtime()?.block_on(async move {
         let daemon = start(options).await?;
@@ -214,7 +219,7 @@ async fn motion(
 }
 
 pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
-    let (mut config, text) = load(&args.config)?;
+    let (mut config, text, warnings) = load(&args.config)?;
     config.recording.directory = args.record_dir;
     let options = DaemonOptions {
         config,
@@ -222,6 +227,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         simulate: true,
         record: true,
         realtime: false,
+        warnings,
     };
     runtime()?.block_on(async move {
         println!("demo: starting the daemon on the built-in simulator (six CiA 402 drives, in-process CAN)");

@@ -25,7 +25,7 @@ use crate::cia402::AxisConfig;
 use crate::config::Config;
 use crate::drives::{DriveNetwork, NetworkConfig};
 use crate::kinematics::{Joints, Model};
-use crate::record::{Recorder, RecorderConfig, RecordingSummary};
+use crate::record::{LogLevel, Recorder, RecorderConfig, RecordingSummary};
 use crate::sim::SimHandle;
 
 /// How a daemon is started.
@@ -40,6 +40,8 @@ pub struct DaemonOptions {
     pub record: bool,
     /// Ask for SCHED_FIFO and mlockall (`[control]`); tests turn it off.
     pub realtime: bool,
+    /// Warnings from loading the configuration, recorded in `/cannula/events`.
+    pub warnings: Vec<String>,
 }
 
 /// What a finished run reports.
@@ -242,6 +244,14 @@ impl Daemon {
         let realtime_warnings = grant_rx.recv().unwrap_or_default();
         for w in &realtime_warnings {
             tracing::warn!("{w}");
+            if let Some(rec) = &recorder {
+                let _ = rec.handle().event(LogLevel::Warning, "realtime", w.clone());
+            }
+        }
+        if let Some(rec) = &recorder {
+            for w in &options.warnings {
+                let _ = rec.handle().event(LogLevel::Warning, "config", w.clone());
+            }
         }
         Ok(Daemon {
             handle,
