@@ -1,21 +1,34 @@
 //! The control loop's kinematics calls allocate nothing after setup: forward kinematics, the
 //! equilibrium, the Jacobian, a warm inverse kinematics solve, and a cold solve on a built table.
-//! One test in this binary, so no other test thread allocates while it counts.
+//! Only allocations on the test's own thread count (the harness's threads may allocate while it
+//! runs, e.g. on a loaded machine).
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use cannula::config::Config;
 use cannula::kinematics::{IkOptions, IkTarget, Joints, Model};
 
 struct Counting;
 
-static COUNTING: AtomicBool = AtomicBool::new(false);
+thread_local! {
+    // Const-initialised: reading it from inside the allocator allocates nothing.
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+fn counting() -> bool {
+    COUNTING.try_with(Cell::get).unwrap_or(false)
+}
+
+fn set_counting(on: bool) {
+    COUNTING.with(|c| c.set(on));
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
+        if counting() {
             ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
         }
         unsafe { System.alloc(layout) }
@@ -24,7 +37,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
+        if counting() {
             ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
         }
         unsafe { System.realloc(ptr, layout, new_size) }
@@ -44,7 +57,7 @@ fn hot_path_does_not_allocate() {
     let opts = IkOptions::default();
 
     // Sanity: the counter sees allocations.
-    COUNTING.store(true, Ordering::SeqCst);
+    set_counting(true);
     let v: Vec<u8> = Vec::with_capacity(16);
     drop(v);
     assert!(ALLOCATIONS.swap(0, Ordering::SeqCst) >= 1);
@@ -69,7 +82,7 @@ fn hot_path_does_not_allocate() {
             std::hint::black_box(&c);
         }
     }
-    COUNTING.store(false, Ordering::SeqCst);
+    set_counting(false);
     assert_eq!(
         ALLOCATIONS.load(Ordering::SeqCst),
         0,
