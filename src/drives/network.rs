@@ -600,6 +600,10 @@ impl DriveNetwork {
         for d in &mut self.drives {
             if d.enable {
                 d.driver.set_target(State::QuickStopActive);
+                // Step the driver on the latest statusword at the next transmit, not on the
+                // drive's next answer: otherwise the RPDOs repeat enable operation until a TPDO
+                // arrives, which on a late or lossy bus delays the quick stop by cycles.
+                d.fresh = true;
             }
         }
     }
