@@ -247,3 +247,195 @@ pub fn rpdo1_controlword(f: &Frame) -> Option<(u8, u16)> {
         )
     })
 }
+
+// ---- `cannula run --sim` as a separate process, and a line client ----
+
+/// A `cannula run --sim` process with its socket and recording in a temp dir.
+pub struct DaemonProcess {
+    pub dir: tempfile::TempDir,
+    pub socket: PathBuf,
+    pub runs: PathBuf,
+    pub child: Option<std::process::Child>,
+}
+
+impl DaemonProcess {
+    /// Starts the daemon with `config/default.toml` plus `extra` TOML; waits for its socket.
+    pub fn start(extra: &str) -> DaemonProcess {
+        Self::start_with_config(&format!("{}\n{extra}\n", default_config_text()))
+    }
+
+    /// Starts the daemon with this configuration text.
+    pub fn start_with_config(text: &str) -> DaemonProcess {
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join("cannula.toml");
+        std::fs::write(&config, text).unwrap();
+        let socket = dir.path().join("cannula.sock");
+        let runs = dir.path().join("runs");
+        let child = std::process::Command::new(env!("CARGO_BIN_EXE_cannula"))
+            .arg("run")
+            .arg("--sim")
+            .arg("--no-realtime")
+            .arg("--config")
+            .arg(&config)
+            .arg("--socket")
+            .arg(&socket)
+            .arg("--record-dir")
+            .arg(&runs)
+            .env("RUST_LOG", "warn")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("spawn cannula run --sim");
+        let mut p = DaemonProcess {
+            dir,
+            socket,
+            runs,
+            child: Some(child),
+        };
+        let deadline = std::time::Instant::now() + Duration::from_secs(20);
+        while std::os::unix::net::UnixStream::connect(&p.socket).is_err() {
+            if let Some(status) = p.child.as_mut().unwrap().try_wait().unwrap() {
+                let out = p.child.take().unwrap().wait_with_output().unwrap();
+                panic!(
+                    "cannula run exited ({status}) before serving:\n{}",
+                    String::from_utf8_lossy(&out.stderr)
+                );
+            }
+            assert!(std::time::Instant::now() < deadline, "no socket after 20 s");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        p
+    }
+
+    pub fn client(&self) -> LineClient {
+        LineClient::connect(&self.socket)
+    }
+
+    pub fn pid(&self) -> i32 {
+        self.child.as_ref().unwrap().id() as i32
+    }
+
+    /// SIGTERM, then waits (at most 20 s) for the exit; returns status, stdout, stderr.
+    pub fn terminate(&mut self) -> (std::process::ExitStatus, String, String) {
+        // SAFETY: kill(2) on the pid of our own child.
+        let rc = unsafe { libc::kill(self.pid(), libc::SIGTERM) };
+        assert_eq!(rc, 0, "kill failed");
+        let mut child = self.child.take().unwrap();
+        let deadline = std::time::Instant::now() + Duration::from_secs(20);
+        loop {
+            if child.try_wait().unwrap().is_some() {
+                break;
+            }
+            if std::time::Instant::now() > deadline {
+                let _ = child.kill();
+                panic!("cannula run did not exit within 20 s of SIGTERM");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let out = child.wait_with_output().unwrap();
+        (
+            out.status,
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    }
+}
+
+impl Drop for DaemonProcess {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.child.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// A blocking JSON-lines client on the daemon's Unix socket.
+pub struct LineClient {
+    reader: std::io::BufReader<std::os::unix::net::UnixStream>,
+    writer: std::os::unix::net::UnixStream,
+    /// Events (lines without `ok`) met while waiting for replies.
+    pub events: Vec<Value>,
+}
+
+impl LineClient {
+    pub fn connect(path: &Path) -> LineClient {
+        let stream = std::os::unix::net::UnixStream::connect(path).expect("connect");
+        stream
+            .set_read_timeout(Some(Duration::from_secs(10)))
+            .unwrap();
+        LineClient {
+            reader: std::io::BufReader::new(stream.try_clone().unwrap()),
+            writer: stream,
+            events: Vec::new(),
+        }
+    }
+
+    pub fn send_raw(&mut self, bytes: &[u8]) {
+        use std::io::Write;
+        self.writer.write_all(bytes).expect("write");
+    }
+
+    /// The next reply (a line with `ok`), or `None` when the daemon closed the connection.
+    pub fn reply(&mut self) -> Option<Value> {
+        use std::io::BufRead;
+        loop {
+            let mut line = String::new();
+            let n = self.reader.read_line(&mut line).expect("read a reply");
+            if n == 0 {
+                return None;
+            }
+            let v: Value = serde_json::from_str(&line)
+                .unwrap_or_else(|e| panic!("daemon sent non-JSON {line:?}: {e}"));
+            if v.get("ok").is_some() {
+                return Some(v);
+            }
+            self.events.push(v);
+        }
+    }
+
+    /// Sends one request object and returns its reply.
+    pub fn request(&mut self, request: Value) -> Value {
+        let mut line = serde_json::to_vec(&request).unwrap();
+        line.push(b'\n');
+        self.send_raw(&line);
+        self.reply().expect("the daemon closed the connection")
+    }
+
+    /// The `result` of an ok reply (panics with the error otherwise).
+    pub fn ok(&mut self, request: Value) -> Value {
+        let reply = self.request(request.clone());
+        assert_eq!(reply["ok"], true, "{request} -> {reply}");
+        reply["result"].clone()
+    }
+
+    pub fn status(&mut self) -> Value {
+        self.ok(serde_json::json!({"id": "s", "cmd": "status"}))
+    }
+
+    /// Polls `status` until `done` holds; the last status, or panics after `timeout`.
+    pub fn wait_status(&mut self, timeout: Duration, done: impl Fn(&Value) -> bool) -> Value {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let s = self.status();
+            if done(&s) {
+                return s;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "status condition not met within {timeout:?}: {s}"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// enable and home, waiting for each.
+    pub fn enable_and_home(&mut self) {
+        self.ok(serde_json::json!({"id": "e", "cmd": "enable"}));
+        self.wait_status(Duration::from_secs(5), |s| s["mode"] == "hold");
+        self.ok(serde_json::json!({"id": "h", "cmd": "home"}));
+        self.wait_status(Duration::from_secs(60), |s| {
+            s["mode"] == "hold" && s["homed"] == true
+        });
+    }
+}
