@@ -1,0 +1,168 @@
+//! A `cannula run --sim` process recorded from start to SIGTERM: the signal stops the motion in
+//! progress, disables the drives and finishes the file (`.mcap.partial` renamed to `.mcap`); the
+//! file reads back with one `/cannula/state` per cycle that ran (none lost), a SYNC on
+//! `/cannula/can` in every cycle, the operator's requests on `/cannula/command`.
+
+mod daemon_support;
+
+use std::time::Duration;
+
+use daemon_support::*;
+use serde_json::{json, Value};
+
+fn time_ns(v: &Value) -> i128 {
+    let t = &v["timestamp"];
+    t["sec"].as_u64().unwrap() as i128 * 1_000_000_000 + t["nsec"].as_u64().unwrap() as i128
+}
+
+/// "cycles: N, overruns: M" from the daemon's report.
+fn report_counts(stdout: &str) -> (u64, u64) {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("cycles: "))
+        .unwrap_or_else(|| panic!("no cycle report on stdout:\n{stdout}"));
+    let nums: Vec<u64> = line
+        .split(|c: char| !c.is_ascii_digit())
+        .filter(|t| !t.is_empty())
+        .map(|t| t.parse().unwrap())
+        .collect();
+    (nums[0], nums[1])
+}
+
+#[test]
+fn sigterm_mid_move_shuts_down_cleanly_and_the_recording_has_every_cycle() {
+    let _one = exclusive();
+    let mut daemon = DaemonProcess::start("");
+    let mut c = daemon.client();
+    c.enable_and_home();
+    c.ok(json!({"id": "m", "cmd": "mark", "text": "before the long move"}));
+    let tip = c.status()["tip"]["position_mm"].clone();
+    let target = [
+        tip[0].as_f64().unwrap(),
+        tip[1].as_f64().unwrap(),
+        tip[2].as_f64().unwrap() + 4.0,
+    ];
+    c.ok(json!({"id": "t", "cmd": "move_tip", "position_mm": target, "speed_mm_s": 1.0}));
+    c.wait_status(Duration::from_secs(2), |s| s["mode"] == "move_tip");
+    std::thread::sleep(Duration::from_millis(500));
+    // While running, the recording is the partial file.
+    let names: Vec<String> = std::fs::read_dir(&daemon.runs)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        names.len() == 1 && names[0].ends_with(".mcap.partial"),
+        "while running: {names:?}"
+    );
+    drop(c);
+
+    let (status, stdout, stderr) = daemon.terminate();
+    assert!(status.success(), "exit {status}:\n{stdout}\n{stderr}");
+    assert!(
+        !stderr.contains("drives still enabled"),
+        "drives left enabled:\n{stderr}"
+    );
+    let (cycles, overruns) = report_counts(&stdout);
+    let path = single_recording(&daemon.runs);
+    assert!(
+        stdout.contains(&path.display().to_string()),
+        "the report names the file:\n{stdout}"
+    );
+    let rec = Recording::read(&path);
+
+    // Every channel's sequence numbers run without a gap: nothing was dropped.
+    let mut seqs: std::collections::BTreeMap<String, u32> = Default::default();
+    for m in &rec.messages {
+        let last = seqs.entry(m.channel.topic.clone()).or_insert(0);
+        assert_eq!(m.sequence, *last + 1, "{}: sequence gap", m.channel.topic);
+        *last = m.sequence;
+    }
+
+    // One state per cycle that ran; cycle numbers rise by one except where a deadline was
+    // missed (the timer skips those cycles, and counts them as overruns).
+    let states = rec.topic("/cannula/state");
+    assert_eq!(states.len() as u64, cycles, "one /cannula/state per cycle");
+    let numbers: Vec<u64> = states
+        .iter()
+        .map(|s| s["cycle"].as_u64().unwrap())
+        .collect();
+    // A late first wake-up skips the first numbers too (and counts as an overrun).
+    let gaps =
+        numbers.windows(2).filter(|w| w[1] != w[0] + 1).count() as u64 + u64::from(numbers[0] != 0);
+    assert!(
+        numbers.windows(2).all(|w| w[1] > w[0]),
+        "cycle numbers must increase"
+    );
+    assert!(
+        gaps <= overruns,
+        "{gaps} gaps in the cycle numbers but only {overruns} overruns"
+    );
+
+    // A SYNC goes out in every cycle: the k-th SYNC after the loop started lies between the
+    // k-th and the (k+1)-th wake-up. The slack covers the two clocks the timestamps come from
+    // (CAN frames: wall clock when sent; states: monotonic at wake-up, shifted to wall time).
+    let slack = 300_000;
+    let wake: Vec<i128> = states.iter().map(time_ns).collect();
+    let syncs: Vec<i128> = rec
+        .topic("/cannula/can")
+        .iter()
+        .filter(|f| f["direction"] == "tx" && f["id"] == SYNC_ID)
+        .map(time_ns)
+        .collect();
+    let first = syncs
+        .iter()
+        .position(|t| *t >= wake[0] - slack)
+        .expect("SYNC frames during the loop");
+    let looped = &syncs[first..];
+    assert!(
+        looped.len() >= wake.len(),
+        "{} SYNC frames for {} cycles",
+        looped.len(),
+        wake.len()
+    );
+    for (k, t) in wake.iter().enumerate() {
+        let sync = looped[k];
+        let next = wake.get(k + 1).copied().unwrap_or(i128::MAX - slack);
+        assert!(
+            sync >= t - slack && sync <= next + slack,
+            "cycle {} (state {k}): its SYNC is missing (the next SYNC is {} us after the \
+             wake-up, the next wake-up {} us after)",
+            numbers[k],
+            (sync - t) / 1000,
+            (next - t) / 1000
+        );
+    }
+
+    // The signal stopped the move before disabling: move_tip, then hold, then disabled.
+    let modes: Vec<&str> = states.iter().map(|s| s["mode"].as_str().unwrap()).collect();
+    let last_move = modes
+        .iter()
+        .rposition(|m| *m == "move_tip")
+        .expect("move_tip recorded");
+    let tail = &modes[last_move + 1..];
+    let first_disabled = tail
+        .iter()
+        .position(|m| *m == "disabled")
+        .expect("disabled at the end");
+    assert!(
+        tail[..first_disabled].iter().all(|m| *m == "hold"),
+        "after the move: {:?}",
+        &tail[..first_disabled.min(20)]
+    );
+    assert!(tail[first_disabled..].iter().all(|m| *m == "disabled"));
+    let last = states.last().unwrap();
+    for d in last["drives"].as_array().unwrap() {
+        assert_ne!(d["state"], "operation enabled", "drive left enabled: {d}");
+    }
+    assert_eq!(last["drives"].as_array().unwrap().len(), 6);
+
+    // The operator's requests and replies, the mark among them.
+    let commands = rec.topic("/cannula/command");
+    assert!(
+        commands
+            .iter()
+            .any(|c| c.to_string().contains("before the long move")),
+        "mark not in /cannula/command: {commands:#?}"
+    );
+    assert!(commands.iter().any(|c| c.to_string().contains("move_tip")));
+}
