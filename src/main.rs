@@ -32,6 +32,8 @@ enum Command {
     Ctl(cannula::cli::ctl::CtlArgs),
     /// Review a recorded run: summary, plots, HTML report, CSV export.
     Review(cannula::cli::review::ReviewArgs),
+    /// Benchmarks: `bench loop` times the control loop on the built-in simulator.
+    Bench(cannula::cli::bench::BenchArgs),
 }
 
 fn init_tracing(level: Option<&str>) {
@@ -60,5 +62,6 @@ fn main() -> anyhow::Result<()> {
         Command::Recover(args) => cannula::cli::recover::run(args),
         Command::Ctl(args) => cannula::cli::ctl::run(args),
         Command::Review(args) => cannula::cli::review::run(args),
+        Command::Bench(args) => cannula::cli::bench::run(args),
     }
 }

@@ -1,5 +1,6 @@
 //! Implementations of the `cannula` subcommands; `src/main.rs` only parses and dispatches.
 
+pub mod bench;
 pub mod can;
 pub mod ctl;
 pub mod drives;

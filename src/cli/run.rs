@@ -38,7 +38,7 @@ pub struct RunArgs {
     pub no_realtime: bool,
 }
 
-fn load(path: &PathBuf) -> anyhow::Result<(Config, String)> {
+pub(crate) fn load(path: &PathBuf) -> anyhow::Result<(Config, String)> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read the configuration {}", path.display()))?;
     let (config, warnings) =
@@ -49,7 +49,7 @@ fn load(path: &PathBuf) -> anyhow::Result<(Config, String)> {
     Ok((config, text))
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -57,7 +57,7 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
-async fn start(options: DaemonOptions) -> anyhow::Result<Daemon> {
+pub(crate) async fn start(options: DaemonOptions) -> anyhow::Result<Daemon> {
     let runtime = tokio::runtime::Handle::current();
     tokio::task::spawn_blocking(move || Daemon::start(options, &runtime)).await?
 }
@@ -132,7 +132,7 @@ fn line(name: &str, p: &Percentiles, f: fn(u64) -> String) -> String {
     )
 }
 
-fn print_report(report: &RunReport) {
+pub(crate) fn print_report(report: &RunReport) {
     let t = &report.timing;
     println!("cycles: {}, overruns: {}", t.cycles, t.overruns);
     println!(
@@ -174,13 +174,13 @@ pub struct DemoArgs {
     pub speed: f64,
 }
 
-const OPERATOR: Origin = Origin {
+pub(crate) const OPERATOR: Origin = Origin {
     connection: 0,
     transport: Transport::Unix,
 };
 
 /// Sends one command and waits for the motion it starts to end; returns how it ended.
-async fn motion(
+pub(crate) async fn motion(
     handle: &LoopHandle,
     command: Command,
     timeout: Duration,
