@@ -171,3 +171,43 @@ fn drive_fault_mid_move_quick_stops_every_drive_and_is_recorded() {
         .iter()
         .all(|m| *m == "fault" || *m == "disabled"));
 }
+
+#[test]
+fn heartbeat_loss_faults_and_reset_is_refused_while_the_cause_persists() {
+    let _one = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let (config, text) = config_in(dir.path(), "");
+    let d = TestDaemon::start(config, text, false);
+    d.enable_and_home();
+    d.daemon()
+        .sim()
+        .expect("simulated")
+        .inject(Injection::StopHeartbeat { node: 5 });
+    assert!(
+        d.wait(Duration::from_secs(3), |s| s.mode == Mode::Fault),
+        "no fault after the heartbeat stopped: {:?}",
+        d.status().mode
+    );
+    assert_eq!(
+        d.status().fault,
+        Some(FaultCause::HeartbeatLost { node: 5 }),
+        "the cause names the silent node"
+    );
+    // Give it a few heartbeat periods: the cause is still there, so the fault stays.
+    std::thread::sleep(Duration::from_millis(300));
+    let refused = d
+        .execute(Command::ResetFault)
+        .expect_err("reset_fault must be refused while the heartbeat is missing");
+    assert!(
+        refused.message.contains("still present") && refused.message.contains("node 5"),
+        "{}",
+        refused.message
+    );
+    let s = d.wait_cycles(20);
+    assert_eq!(
+        s.mode,
+        Mode::Fault,
+        "still in fault after the refused reset"
+    );
+    d.shutdown();
+}
