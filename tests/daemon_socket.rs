@@ -131,11 +131,14 @@ fn a_client_disconnecting_mid_jog_stops_the_jog() {
     );
     assert_eq!(stopped["last_motion"]["kind"], "jog", "{stopped}");
     assert_eq!(stopped["last_motion"]["outcome"], "stopped", "{stopped}");
-    // And it stays stopped.
+    // And it stays stopped (once the stages have caught up with the last target).
+    std::thread::sleep(Duration::from_millis(100));
+    let settled = watcher.status();
     std::thread::sleep(Duration::from_millis(200));
     let later = watcher.status();
+    assert_eq!(later["mode"], "hold");
     assert_eq!(
-        later["joints"], stopped["joints"],
+        later["joints"], settled["joints"],
         "stages still moving after the stop"
     );
 }

@@ -111,7 +111,11 @@ fn bench_loop(args: LoopArgs) -> anyhow::Result<()> {
             let started = Instant::now();
             let mut moves = 0u32;
             while started.elapsed().as_secs_f64() < args.seconds {
-                let dz = if moves.is_multiple_of(2) { args.stroke_mm } else { 0.0 };
+                let dz = if moves.is_multiple_of(2) {
+                    args.stroke_mm
+                } else {
+                    0.0
+                };
                 let command = Command::MoveTip(MoveTip {
                     position_mm: [base.x, base.y, base.z + dz],
                     direction: None,
@@ -146,7 +150,7 @@ fn bench_loop(args: LoopArgs) -> anyhow::Result<()> {
         if let Some(rec) = &report.recording {
             let st = &rec.stats;
             let drops = st.state_dropped + st.can_dropped + st.event_dropped + st.async_dropped;
-            println!("recorder drops: {drops}");
+            println!("recorder drops: {drops} (the bench's recording is temporary and removed)");
         }
         Ok(())
     })
