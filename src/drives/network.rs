@@ -590,6 +590,10 @@ impl DriveNetwork {
         d.driver = state_driver(node, timeout);
         d.driver_error = None;
         d.enable = true;
+        // Step the new driver on the latest statusword at the next transmit: without a step it
+        // has sent nothing, and a drive whose TPDO is late this cycle would be sent disable
+        // voltage (0x00), dropping an enabled drive out of operation enabled.
+        d.fresh = true;
         Ok(())
     }
 
