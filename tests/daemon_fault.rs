@@ -211,3 +211,30 @@ fn heartbeat_loss_faults_and_reset_is_refused_while_the_cause_persists() {
     );
     d.shutdown();
 }
+
+#[test]
+fn enabling_with_late_feedback_reaches_hold_and_stays() {
+    let _one = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let (config, text) = config_in(dir.path(), "");
+    let d = TestDaemon::start(config, text, false);
+    // Node 1 answers SYNC a cycle and a half late: its TPDO misses the cycle that applies the
+    // enable (a busy bus, a slow drive). The drive must stay enabled all the same.
+    let sim = d.daemon().sim().expect("simulated");
+    sim.inject(Injection::ResponseDelay {
+        node: 1,
+        delay: Duration::from_millis(3),
+    });
+    std::thread::sleep(Duration::from_millis(50));
+    d.execute(Command::Enable).expect("enable");
+    assert!(
+        d.wait(Duration::from_secs(5), |s| s.mode == Mode::Hold),
+        "not holding after enable: {:?}",
+        d.status()
+    );
+    let s = d.wait_cycles(100);
+    assert_eq!(s.mode, Mode::Hold, "fault after enable: {:?}", s.fault);
+    let (outcome, _) = d.motion(Command::Home, Duration::from_secs(30));
+    assert_eq!(outcome, MotionOutcome::Completed);
+    d.shutdown();
+}
