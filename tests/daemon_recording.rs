@@ -15,6 +15,24 @@ fn time_ns(v: &Value) -> i128 {
     t["sec"].as_u64().unwrap() as i128 * 1_000_000_000 + t["nsec"].as_u64().unwrap() as i128
 }
 
+/// The CAN frames the recorder reports as dropped ("dropped: A state, B CAN, ...").
+fn dropped_can(stdout: &str) -> u64 {
+    let line = stdout
+        .lines()
+        .find(|l| l.contains("dropped: "))
+        .unwrap_or_else(|| panic!("no recorder line on stdout:\n{stdout}"));
+    let after = line.split("dropped: ").nth(1).unwrap();
+    let state: u64 = after.split(' ').next().unwrap().parse().unwrap();
+    assert_eq!(state, 0, "states dropped: {line}");
+    after
+        .split(", ")
+        .nth(1)
+        .and_then(|t| t.strip_suffix(" CAN"))
+        .expect("CAN drop count")
+        .parse()
+        .unwrap()
+}
+
 /// "cycles: N, overruns: M" from the daemon's report.
 fn report_counts(stdout: &str) -> (u64, u64) {
     let line = stdout
@@ -109,29 +127,32 @@ fn sigterm_mid_move_shuts_down_cleanly_and_the_recording_has_every_cycle() {
         .filter(|f| f["direction"] == "tx" && f["id"] == SYNC_ID)
         .map(time_ns)
         .collect();
-    let first = syncs
+    // The recorder drops (and counts) frames rather than block the loop: a SYNC may be
+    // missing from the file only where the report counts a dropped CAN frame.
+    let can_dropped = dropped_can(&stdout);
+    let mut k = syncs
         .iter()
         .position(|t| *t >= wake[0] - slack)
         .expect("SYNC frames during the loop");
-    let looped = &syncs[first..];
-    assert!(
-        looped.len() >= wake.len(),
-        "{} SYNC frames for {} cycles",
-        looped.len(),
-        wake.len()
-    );
-    for (k, t) in wake.iter().enumerate() {
-        let sync = looped[k];
-        let next = wake.get(k + 1).copied().unwrap_or(i128::MAX - slack);
-        assert!(
-            sync >= t - slack && sync <= next + slack,
-            "cycle {} (state {k}): its SYNC is missing (the next SYNC is {} us after the \
-             wake-up, the next wake-up {} us after)",
-            numbers[k],
-            (sync - t) / 1000,
-            (next - t) / 1000
-        );
+    let (mut missing, mut extra) = (0u64, 0u64);
+    for (i, t) in wake.iter().enumerate() {
+        let next = wake.get(i + 1).copied().unwrap_or(i128::MAX - slack);
+        while k < syncs.len() && syncs[k] < t - slack {
+            extra += 1;
+            k += 1;
+        }
+        if k < syncs.len() && syncs[k] <= next + slack {
+            k += 1;
+        } else {
+            missing += 1;
+            eprintln!("cycle {} (state {i}): no SYNC recorded", numbers[i]);
+        }
     }
+    assert_eq!(extra, 0, "SYNC frames outside any cycle");
+    assert!(
+        missing <= can_dropped,
+        "{missing} cycles without a recorded SYNC, but only {can_dropped} CAN frames dropped"
+    );
 
     // The signal stopped the move before disabling: move_tip, then hold, then disabled.
     let modes: Vec<&str> = states.iter().map(|s| s["mode"].as_str().unwrap()).collect();
