@@ -35,6 +35,8 @@ enum Command {
     Ctl(cannula::cli::ctl::CtlArgs),
     /// Review a recorded run: summary, plots, HTML report, CSV export.
     Review(cannula::cli::review::ReviewArgs),
+    /// Benchmarks: `bench loop` times the control loop on the built-in simulator.
+    Bench(cannula::cli::bench::BenchArgs),
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -72,5 +74,6 @@ fn main() -> anyhow::Result<()> {
         Command::Recover(args) => cannula::cli::recover::run(args),
         Command::Ctl(args) => cannula::cli::ctl::run(args),
         Command::Review(args) => cannula::cli::review::run(args),
+        Command::Bench(args) => cannula::cli::bench::run(args),
     }
 }

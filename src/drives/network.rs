@@ -590,6 +590,10 @@ impl DriveNetwork {
         d.driver = state_driver(node, timeout);
         d.driver_error = None;
         d.enable = true;
+        // Step the new driver on the latest statusword at the next transmit: without a step it
+        // has sent nothing, and a drive whose TPDO is late this cycle would be sent disable
+        // voltage (0x00), dropping an enabled drive out of operation enabled.
+        d.fresh = true;
         Ok(())
     }
 
@@ -600,6 +604,10 @@ impl DriveNetwork {
         for d in &mut self.drives {
             if d.enable {
                 d.driver.set_target(State::QuickStopActive);
+                // Step the driver on the latest statusword at the next transmit, not on the
+                // drive's next answer: otherwise the RPDOs repeat enable operation until a TPDO
+                // arrives, which on a late or lossy bus delays the quick stop by cycles.
+                d.fresh = true;
             }
         }
     }
