@@ -103,10 +103,11 @@ fn bad_requests_get_errors_and_the_daemon_keeps_serving() {
 fn a_client_disconnecting_mid_jog_stops_the_jog() {
     let _one = exclusive();
     // The deadman at its longest (2 s) so that only the disconnect can stop the jog quickly.
-    let text =
-        default_config_text().replacen("[control]\n", "[control]\njog_timeout_ms = 2000\n", 1);
-    let daemon =
-        DaemonProcess::start_with_config(&format!("{text}\n[server]\njog_timeout_ms = 2000\n"));
+    let text = merged_config_text(
+        &default_config_text(),
+        "[control]\njog_timeout_ms = 2000\n[server]\njog_timeout_ms = 2000\n",
+    );
+    let daemon = DaemonProcess::start_with_config(&text);
     let mut watcher = daemon.client();
     watcher.enable_and_home();
     let mut jogger = daemon.client();

@@ -37,8 +37,26 @@ pub fn default_config_text() -> String {
 
 /// `config/default.toml` with its recording and socket in `dir`, plus `extra` TOML appended
 /// (e.g. a `[safety]` table).
+/// `base` with the tables of `extra` merged in (keys of `extra` win), so a test can change
+/// one key of a section the default file already has.
+pub fn merged_config_text(base: &str, extra: &str) -> String {
+    fn merge(into: &mut toml::Table, from: toml::Table) {
+        for (key, value) in from {
+            match (into.get_mut(&key), value) {
+                (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
+                (_, value) => {
+                    into.insert(key, value);
+                }
+            }
+        }
+    }
+    let mut table: toml::Table = base.parse().expect("base config parses");
+    merge(&mut table, extra.parse().expect("extra config parses"));
+    toml::to_string(&table).expect("config serialises")
+}
+
 pub fn config_in(dir: &Path, extra: &str) -> (Config, String) {
-    let text = format!("{}\n{extra}\n", default_config_text());
+    let text = merged_config_text(&default_config_text(), extra);
     let (mut config, _warnings) = Config::from_toml_str(&text).expect("config parses");
     config.recording.directory = dir.join("runs");
     config.server.socket_path = dir.join("cannula.sock");
@@ -262,7 +280,7 @@ pub struct DaemonProcess {
 impl DaemonProcess {
     /// Starts the daemon with `config/default.toml` plus `extra` TOML; waits for its socket.
     pub fn start(extra: &str) -> DaemonProcess {
-        Self::start_with_config(&format!("{}\n{extra}\n", default_config_text()))
+        Self::start_with_config(&merged_config_text(&default_config_text(), extra))
     }
 
     /// Starts the daemon with this configuration text.
