@@ -6,7 +6,7 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::can::BusSpec;
-use crate::sim::{FaultSpec, SimFile, SimRunner};
+use crate::sim::{FaultKind, FaultSpec, Injection, SimFile, SimRunner};
 
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
@@ -24,6 +24,11 @@ pub struct SimArgs {
     /// (repeatable), e.g. `--fault 3:drive@1.5`.
     #[arg(long = "fault")]
     pub faults: Vec<String>,
+    /// Inject a fault when the simulator receives SIGUSR1: NODE:KIND (repeatable; all fire on
+    /// each signal), e.g. `--fault-on-usr1 3:drive`. For tests that must fault mid-move whatever
+    /// the machine's speed, where `--fault NODE:KIND@SECONDS` cannot tell when the move is.
+    #[arg(long = "fault-on-usr1")]
+    pub faults_on_usr1: Vec<String>,
     /// Probability that a frame is lost, 0-1 (overrides `sim.drop_rate`).
     #[arg(long)]
     pub drop_rate: Option<f64>,
@@ -52,6 +57,23 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
     if let Some(delay) = args.response_delay_ms {
         file.sim.response_delay_ms = delay;
     }
+    // Same NODE:KIND syntax as --fault, without the time.
+    let on_usr1 = args
+        .faults_on_usr1
+        .iter()
+        .map(|spec| {
+            let f = FaultSpec::parse(&format!("{spec}@0"))
+                .with_context(|| format!("--fault-on-usr1 {spec:?}"))?;
+            Ok(match f.kind {
+                FaultKind::Drive => Injection::DriveFault {
+                    node: f.node,
+                    code: crate::canopen::emcy::code::CONTINUOUS_OVER_CURRENT,
+                },
+                FaultKind::HeartbeatStop => Injection::StopHeartbeat { node: f.node },
+                FaultKind::Mute => Injection::Mute { node: f.node },
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let mut nodes = file.nodes()?;
     if !args.nodes.is_empty() {
         for id in &args.nodes {
@@ -78,11 +100,16 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         use tokio::signal::unix::{signal, SignalKind};
         let mut term = signal(SignalKind::terminate()).context("cannot watch SIGTERM")?;
         let mut int = signal(SignalKind::interrupt()).context("cannot watch SIGINT")?;
+        let mut usr1 = signal(SignalKind::user_defined1()).context("cannot watch SIGUSR1")?;
         let mut check = tokio::time::interval(Duration::from_millis(100));
         loop {
             tokio::select! {
                 _ = term.recv() => break,
                 _ = int.recv() => break,
+                _ = usr1.recv() => for injection in &on_usr1 {
+                    tracing::info!(?injection, "SIGUSR1: injecting");
+                    handle.inject(*injection);
+                },
                 _ = check.tick() => if handle.is_finished() { break },
             }
         }
