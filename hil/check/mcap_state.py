@@ -8,7 +8,14 @@ back, and, when messages are JSON objects with an integer `cycle` field, cycles 
 With --cycles N the count must be N; with --syncs LOG it must equal the number of SYNC frames in
 that candump log within --tolerance (the first and last cycles may fall outside the recording).
 
-Usage: mcap_state.py FILE [--topic T] [--partial] [--cycles N | --syncs LOG [--tolerance K]]
+The daemon's loop skips the periods it missed rather than bursting (src/control/rt.rs), so under
+load its `cycle` numbers jump; --skipped-cycles-ok accepts such jumps (counting them) while
+still requiring every executed cycle's state, in order. With --since-first-state, only SYNCs at
+or after the first state message's log time count (the daemon's bring-up sends SYNCs before its
+loop starts; the guest's candump and the daemon share one clock).
+
+Usage: mcap_state.py FILE [--topic T] [--partial] [--skipped-cycles-ok]
+                        [--cycles N | --syncs LOG [--since-first-state] [--tolerance K]]
 Exit status 0 when the file passes, 1 with the first problem on the last line of stderr.
 """
 
@@ -27,15 +34,22 @@ except ImportError:  # pragma: no cover - reported to the caller
           "into hil/cache/venv)", file=sys.stderr)
     sys.exit(1)
 
-SYNC_LINE = re.compile(r"^\(\d+\.\d{6}\) \S+ 080#(?:[0-9A-F]{2})?$")
+SYNC_LINE = re.compile(r"^\((\d+)\.(\d{6})\) \S+ 080#(?:[0-9A-F]{2})?(?: [RT])?$")
 
 
-def count_syncs(path: str) -> int:
+def count_syncs(path: str, since_ns: int | None = None) -> int:
+    count = 0
     with open(path, encoding="ascii", errors="replace") as f:
-        return sum(1 for line in f if SYNC_LINE.match(line.rstrip("\n")))
+        for line in f:
+            m = SYNC_LINE.match(line.rstrip("\n"))
+            if m and (since_ns is None or int(m[1]) * 10**9 + int(m[2]) * 1000 >= since_ns):
+                count += 1
+    return count
 
 
-def read_state(path: str, topic: str, partial: bool, problems: list[str]) -> dict:
+def read_state(
+    path: str, topic: str, partial: bool, problems: list[str], skips_ok: bool = False
+) -> dict:
     with open(path, "rb") as f:
         if partial:
             reader = NonSeekingReader(f, validate_crcs=True)
@@ -54,6 +68,8 @@ def read_state(path: str, topic: str, partial: bool, problems: list[str]) -> dic
         last_seq: dict[int, int] = {}
         last_time = None
         last_cycle = None
+        first_time = None
+        skipped = 0
         truncated = False
         # File order, not the reader's log-time sort: the order written is what is checked.
         messages = reader.iter_messages(topics=[topic], log_time_order=False)
@@ -79,6 +95,8 @@ def read_state(path: str, topic: str, partial: bool, problems: list[str]) -> dic
             if last_time is not None and message.log_time < last_time:
                 problems.append(f"{topic}: log_time {message.log_time} before {last_time}")
             last_time = message.log_time
+            if first_time is None:
+                first_time = message.log_time
             if channel.message_encoding == "json":
                 try:
                     body = json.loads(message.data)
@@ -88,9 +106,14 @@ def read_state(path: str, topic: str, partial: bool, problems: list[str]) -> dic
                 cycle = body.get("cycle") if isinstance(body, dict) else None
                 if isinstance(cycle, int):
                     if last_cycle is not None and cycle != last_cycle + 1:
-                        problems.append(f"{topic}: cycle {cycle} after {last_cycle}")
+                        if skips_ok and cycle > last_cycle + 1:
+                            skipped += cycle - last_cycle - 1
+                        else:
+                            problems.append(f"{topic}: cycle {cycle} after {last_cycle}")
                     last_cycle = cycle
-    result = {"messages": count}
+    result = {"messages": count, "first_log_time": first_time}
+    if skips_ok:
+        result["skipped_cycles"] = skipped
     if partial:
         result["truncated"] = truncated
     return result
@@ -105,11 +128,16 @@ def main(argv: list[str] | None = None) -> int:
     group.add_argument("--cycles", type=int, help="exact number of cycles expected")
     group.add_argument("--syncs", metavar="LOG", help="candump log whose SYNCs count the cycles")
     parser.add_argument("--tolerance", type=int, default=2, help="allowed difference to --syncs")
+    parser.add_argument("--since-first-state", action="store_true",
+                        help="count only SYNCs from the first state message's log time on")
+    parser.add_argument("--skipped-cycles-ok", action="store_true",
+                        help="accept cycle numbers that jump forward (missed periods)")
     args = parser.parse_args(argv)
 
     problems: list[str] = []
     try:
-        summary = read_state(args.file, args.topic, args.partial, problems)
+        summary = read_state(args.file, args.topic, args.partial, problems,
+                             args.skipped_cycles_ok)
     except OSError as e:
         problems.append(f"cannot read {args.file}: {e.strerror}")
         summary = {"messages": 0}
@@ -123,13 +151,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.cycles is not None and count != args.cycles:
         problems.append(f"{count} {args.topic} messages for {args.cycles} cycles")
     if args.syncs:
-        syncs = count_syncs(args.syncs)
+        since = summary.get("first_log_time") if args.since_first_state else None
+        syncs = count_syncs(args.syncs, since)
         summary["syncs"] = syncs
         if abs(count - syncs) > args.tolerance:
             problems.append(
                 f"{count} {args.topic} messages but {syncs} SYNCs on the bus "
                 f"(tolerance {args.tolerance})"
             )
+    summary.pop("first_log_time", None)
     summary["problems"] = len(problems)
     print(" ".join(f"{k}={v}" for k, v in summary.items()))
     for p in problems[:50]:

@@ -214,6 +214,25 @@ class McapStateCheck(unittest.TestCase):
         skipped = self.write([0, 1, 2, 4, 5])
         self.assertIn("cycle 4 after 2", self.check(skipped)[1])
 
+    def test_skipped_cycles_pass_only_when_allowed_and_never_backwards(self):
+        skipped = self.write([0, 1, 2, 5, 6])
+        self.assertEqual(self.check(skipped, "--skipped-cycles-ok")[0], 0)
+        backwards = self.write([0, 1, 2, 1, 3])
+        self.assertIn("cycle 1 after 2", self.check(backwards, "--skipped-cycles-ok")[1])
+
+    def test_syncs_before_the_first_state_are_left_out_when_asked(self):
+        # States from t = 1 s (write()'s first log time); 5 bring-up SYNCs before, 10 after.
+        path = self.write(range(10))
+        lines = [f"(0.{i:06d}) vcan0 080#" for i in range(5)]
+        lines += [f"(1.{2000 * i:06d}) vcan0 080#" for i in range(10)]
+        with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
+            f.write("\n".join(lines) + "\n")
+        self.addCleanup(os.unlink, f.name)
+        status, err = self.check(path, "--syncs", f.name)
+        self.assertIn("10 /cannula/state messages but 15 SYNCs", err)
+        self.assertEqual(self.check(path, "--syncs", f.name, "--since-first-state",
+                                    "--tolerance", "0")[0], 0)
+
     def test_log_time_going_back_is_caught(self):
         path = self.write(range(10), time=lambda i: 1_000_000 + 1000 * i - 5000 * (i == 7))
         self.assertIn("log_time 1002000 before 1006000", self.check(path)[1])

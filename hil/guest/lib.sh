@@ -15,6 +15,14 @@
 #   hil_wait_exit NAME SECS     wait for it to end (fail after SECS); its status in HIL_STATUS
 #   hil_stop NAME               SIGTERM (SIGKILL after 5 s), then as hil_wait_exit
 #   hil_wait_until SECS WHAT CMD...   poll CMD every 0.1 s; fail "timed out ... waiting for WHAT"
+# The daemon (cannula run) and the simulated drives (cannula sim) as separate processes on vcan0:
+#   hil_sim_start NAME [ARG]...     cannula sim on vcan0 with the HIL config (extra args: faults)
+#   hil_daemon_start NAME [ARG]...  cannula run, recording into $HIL_OUT/rec; waits until it answers
+#   hil_ctl ARG...                  cannula ctl on the daemon's socket (output on stdout)
+#   hil_status                      the daemon's status as one JSON line, in HIL_STATUS_JSON
+#   hil_jq FILTER                   jq -r FILTER on HIL_STATUS_JSON
+#   hil_tip_error X Y Z             distance (mm) of the measured tip from X Y Z, in HIL_TIP_ERROR
+#   hil_sim_signal NAME SIGNAL      send SIGNAL to the simulator NAME (its --fault-on-usr1 faults)
 
 export HIL_BUS=vcan0
 export HIL_CONFIG=/hil/config
@@ -129,5 +137,79 @@ hil_wait_until() {
         [ "$hil_ticks" -gt 0 ] || hil_fail "timed out after $hil_secs s waiting for $hil_what"
         sleep 0.1
         hil_ticks=$((hil_ticks - 1))
+    done
+}
+
+# ----- the daemon and the simulated drives ------------------------------------------------------
+
+export HIL_DAEMON_CONFIG=/hil/cannula-vcan.toml
+export HIL_SOCKET=/tmp/cannula.sock
+
+hil_sim_start() {
+    hil_sim_name=$1
+    shift
+    hil_spawn "$hil_sim_name" cannula sim --bus "$HIL_BUS" --config "$HIL_DAEMON_CONFIG" "$@"
+    hil_sim_up() {
+        hil_running "$hil_sim_name" ||
+            hil_fail "cannula sim ($hil_sim_name) exited: $(tail -n 1 "$HIL_OUT/$hil_sim_name.log")"
+        grep -qs "simulated drives running" "$HIL_OUT/$hil_sim_name.log"
+    }
+    hil_wait_until 30 "cannula sim ($hil_sim_name) to start" hil_sim_up
+}
+
+hil_ctl() {
+    cannula ctl --socket "$HIL_SOCKET" "$@"
+}
+
+hil_daemon_start() {
+    hil_daemon_name=$1
+    shift
+    rm -f "$HIL_SOCKET"
+    mkdir -p "$HIL_OUT/rec"
+    hil_spawn "$hil_daemon_name" cannula run --config "$HIL_DAEMON_CONFIG" --socket "$HIL_SOCKET" \
+        --record-dir "$HIL_OUT/rec" --no-realtime "$@"
+    hil_daemon_up() {
+        hil_running "$hil_daemon_name" ||
+            hil_fail "cannula run ($hil_daemon_name) exited: $(grep -v '^ *$' "$HIL_OUT/$hil_daemon_name.log" | tail -n 1)"
+        [ -S "$HIL_SOCKET" ] && hil_ctl status >/dev/null 2>&1
+    }
+    hil_wait_until 60 "cannula run ($hil_daemon_name) to bring up the drives and answer" hil_daemon_up
+}
+
+hil_status() {
+    HIL_STATUS_JSON=$(hil_ctl --json status) || hil_fail "cannula ctl status failed: $HIL_STATUS_JSON"
+}
+
+hil_jq() {
+    printf '%s\n' "$HIL_STATUS_JSON" | jq -r "$1"
+}
+
+hil_tip_error() {
+    hil_status
+    HIL_TIP_ERROR=$(printf '%s\n' "$HIL_STATUS_JSON" | jq -r --argjson x "$1" --argjson y "$2" --argjson z "$3" \
+        '.result.tip.position_mm | [.[0] - $x, .[1] - $y, .[2] - $z] | map(. * .) | add | sqrt')
+}
+
+hil_sim_signal() {
+    hil_pid "$1"
+    kill -"$2" "$hil_p" || hil_fail "kill -$2 $1 (pid $hil_p) failed"
+}
+
+# Seconds since boot (whole), for deadlines that hold however slow each poll is.
+hil_now() {
+    cut -d. -f1 /proc/uptime
+}
+
+# Waits up to SECS until the daemon's status satisfies the jq condition COND (e.g.
+# '.result.mode == "hold"'); the failure names the last mode and fault seen. The deadline is by
+# the clock: under emulation one `cannula ctl` call can take longer than the poll interval.
+hil_wait_status() {
+    hil_ws_deadline=$(($(hil_now) + $1))
+    while :; do
+        hil_status
+        [ "$(hil_jq "$2")" = true ] && return 0
+        [ "$(hil_now)" -lt "$hil_ws_deadline" ] ||
+            hil_fail "timed out after $1 s waiting for $2 (last: $(hil_jq '.result | "mode \(.mode), motion \(.motion), fault \(.fault)"'))"
+        sleep 0.1
     done
 }
