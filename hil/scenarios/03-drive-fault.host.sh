@@ -1,0 +1,23 @@
+# 03-drive-fault, host side — the quick stop on the bus and the fault in the recording.
+#
+# What it checks:
+#   1. candump's log: every frame well-formed; from node 3's EMCY on, every drive's TPDO1
+#      statusword shows quick stop active (node 3: fault) within two SYNC periods.
+#   2. The daemon's MCAP (closed on SIGTERM) reads through PyPI `mcap`, one /cannula/state per
+#      executed cycle, and its /cannula/events hold the EMCY of node 3 with code 0x2310, the
+#      quick stop, the fault, and its clearing after reset_fault, in that order.
+# Why: "within two cycles" is a timing claim, measured here in bus cycles, not in the guest.
+#
+# Run by hil/run on the host: $1 is this scenario's artefact folder; HIL_PYTHON, HIL_CHECK set.
+set -euo pipefail
+dir=$1
+"$HIL_PYTHON" "$HIL_CHECK/candump.py" --format-only "$dir/candump.log"
+"$HIL_PYTHON" "$HIL_CHECK/quickstop.py" "$dir/candump.log" --node 3 --emcy --within 2
+recordings=("$dir"/rec/*.mcap)
+[[ -e ${recordings[0]} && ${#recordings[@]} -eq 1 ]] ||
+    { echo "expected one closed recording in rec/, found: ${recordings[*]}"; exit 1; }
+"$HIL_PYTHON" "$HIL_CHECK/mcap_state.py" "${recordings[0]}" --skipped-cycles-ok
+"$HIL_PYTHON" "$HIL_CHECK/mcap_events.py" "${recordings[0]}" \
+    "EMCY \(node 3, code 0x2310\)" "fault: quick stop" "drive fault cleared \(node 3\)"
+# The fault's own event: logged by another thread, on either side of the EMCY.
+"$HIL_PYTHON" "$HIL_CHECK/mcap_events.py" "${recordings[0]}" "node 3: emergency 0x2310"
