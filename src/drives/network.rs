@@ -94,6 +94,8 @@ struct Drive {
     statusword: Option<u16>,
     /// A statusword arrived that the state driver has not seen yet.
     fresh: bool,
+    /// The controlword in the last RPDO1, repeated until a fresh statusword arrives.
+    sent_controlword: u16,
     actual: i32,
     target: i32,
     last_feedback: Option<Instant>,
@@ -197,6 +199,7 @@ impl DriveNetwork {
                 booted: false,
                 statusword: None,
                 fresh: false,
+                sent_controlword: 0,
                 actual: 0,
                 target: 0,
                 last_feedback: None,
@@ -567,11 +570,15 @@ impl DriveNetwork {
                     0
                 }
             },
-            (true, _) => d.driver.last_controlword().0,
+            // Not the state driver's own last command: `reset_fault` replaces the driver, and a
+            // new one has sent nothing (0 = disable voltage), which would drop an enabled drive
+            // whose answer is a cycle late.
+            (true, _) => d.sent_controlword,
             // Disable voltage: the safe command for a drive the master does not enable.
             (false, _) => 0,
         };
         let d = &mut self.drives[slot];
+        d.sent_controlword = controlword;
         if d.state() != Some(State::OperationEnabled) {
             d.target = d.actual;
         }
@@ -1043,5 +1050,31 @@ mod tests {
         assert_eq!(interpolation_period(Duration::from_millis(2)), (2, -3));
         assert_eq!(interpolation_period(Duration::from_micros(500)), (5, -4));
         assert_eq!(interpolation_period(Duration::from_micros(250)), (250, -6));
+    }
+
+    /// Found in the HIL guest, where a drive's TPDO can come a cycle late: `enable` re-arms
+    /// every drive with `reset_fault`, and the cycle after it, with no fresh statusword, sent
+    /// disable voltage (the new state driver had sent nothing) and dropped enabled drives.
+    #[test]
+    fn reset_fault_keeps_an_enabled_drive_enabled_while_its_statusword_is_late() {
+        let bus = crate::can::inproc::InprocBus::new("network-reset-fault-late-tpdo");
+        let node = NodeId::new(1).unwrap();
+        let config = NetworkConfig::new(vec![node], Duration::from_millis(2));
+        let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
+        let now = Instant::now();
+        let d = &mut net.drives[0];
+        d.enable = true;
+        d.statusword = Some(0x1237); // operation enabled
+        d.fresh = true;
+        assert_eq!(net.next_command(0, now).controlword, 0x0F);
+        net.reset_fault(1).unwrap();
+        // No TPDO this cycle: the drive is still enabled as far as anyone knows.
+        assert_eq!(net.next_command(0, now).controlword, 0x0F);
+        // Its (late) statusword arrives: still operation enabled, still held there.
+        net.drives[0].fresh = true;
+        assert_eq!(net.next_command(0, now).controlword, 0x0F);
+        // A drive the master stops enabling is sent disable voltage at once.
+        net.disable(1).unwrap();
+        assert_eq!(net.next_command(0, now).controlword, 0x00);
     }
 }
