@@ -20,7 +20,7 @@
 #   hil_daemon_start NAME [ARG]...  cannula run, recording into $HIL_OUT/rec; waits until it answers
 #   hil_ctl ARG...                  cannula ctl on the daemon's socket (output on stdout)
 #   hil_status                      the daemon's status as one JSON line, in HIL_STATUS_JSON
-#   hil_jq FILTER                   jq -r FILTER on HIL_STATUS_JSON
+#   hil_jq [-c] FILTER              jq -r (or -c, one line) FILTER on HIL_STATUS_JSON
 #   hil_tip_error X Y Z             distance (mm) of the measured tip from X Y Z, in HIL_TIP_ERROR
 #   hil_sim_signal NAME SIGNAL      send SIGNAL to the simulator NAME (its --fault-on-usr1 faults)
 
@@ -181,7 +181,11 @@ hil_status() {
 }
 
 hil_jq() {
-    printf '%s\n' "$HIL_STATUS_JSON" | jq -r "$1"
+    if [ "$1" = -c ]; then
+        printf '%s\n' "$HIL_STATUS_JSON" | jq -c "$2"
+    else
+        printf '%s\n' "$HIL_STATUS_JSON" | jq -r "$1"
+    fi
 }
 
 hil_tip_error() {
