@@ -26,7 +26,9 @@ use crate::canopen::pdo::{csp_rpdo1, csp_tpdo1, CspCommand, CspFeedback};
 use crate::canopen::sdo::{SdoClient, SdoError, SdoOutcome, SdoWrite};
 use crate::canopen::sync::SyncProducer;
 use crate::canopen::{cob, NodeId};
-use crate::cia402::{Cia402Error, DriveStep, ModeOfOperation, State, StateDriver, Statusword};
+use crate::cia402::{
+    Cia402Error, Command, DriveStep, ModeOfOperation, State, StateDriver, Statusword,
+};
 
 /// How many events one exchange can report; more are counted in
 /// [`DriveNetwork::events_dropped`].
@@ -570,6 +572,14 @@ impl DriveNetwork {
                     0
                 }
             },
+            // A quick stop goes out in the cycle it is decided, not after the drive's next answer:
+            // when a TPDO is late (a busy bus, a slow drive) the tubes must not keep following.
+            (true, _)
+                if d.driver.target() == State::QuickStopActive
+                    && d.state() == Some(State::OperationEnabled) =>
+            {
+                Command::QuickStop.bits()
+            }
             // Not the state driver's own last command: `reset_fault` replaces the driver, and a
             // new one has sent nothing (0 = disable voltage), which would drop an enabled drive
             // whose answer is a cycle late.
@@ -1076,5 +1086,30 @@ mod tests {
         // A drive the master stops enabling is sent disable voltage at once.
         net.disable(1).unwrap();
         assert_eq!(net.next_command(0, now).controlword, 0x00);
+    }
+
+    /// Found in the HIL guest: a drive's EMCY arrived in a cycle without its TPDO, and the
+    /// quick stop decided on it waited two cycles for a fresh statusword, the drives following
+    /// their targets meanwhile.
+    #[test]
+    fn quick_stop_goes_out_at_once_even_while_a_statusword_is_late() {
+        let bus = crate::can::inproc::InprocBus::new("network-quick-stop-late-tpdo");
+        let node = NodeId::new(1).unwrap();
+        let config = NetworkConfig::new(vec![node], Duration::from_millis(2));
+        let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
+        let now = Instant::now();
+        let d = &mut net.drives[0];
+        d.enable = true;
+        d.statusword = Some(0x1237); // operation enabled
+        d.fresh = true;
+        assert_eq!(net.next_command(0, now).controlword, 0x0F);
+        net.quick_stop_all();
+        // No TPDO since: the quick stop is sent anyway, and repeated.
+        assert_eq!(net.next_command(0, now).controlword, 0x02);
+        assert_eq!(net.next_command(0, now).controlword, 0x02);
+        // The drive answers quick stop active: held there.
+        net.drives[0].statusword = Some(0x1217);
+        net.drives[0].fresh = true;
+        assert_eq!(net.next_command(0, now).controlword, 0x02);
     }
 }
