@@ -10,11 +10,12 @@ the frames it sends ("tx") and receives ("rx") on /cannula/can. Over the time bo
   of those kinds, and the daemon's recorded tx frames are exactly that run;
 * the same for the frames the drives send (EMCY 081-0FF, TPDOs 180-4FF, SDO responses
   580-5FF, heartbeats 700-77E) against the daemon's rx frames;
-* merged, both sequences interleave the same way (same order of all frames) except where a
-  drive's frame and a master's frame crossed in flight: each such crossing swaps two adjacent
-  frames from different senders, counted and reported, and at most --max-crossings allowed.
+* merged, both sequences interleave the same way except where a drive's frame and the master's
+  crossed in flight (the daemon reads what arrived during its own transmit burst at its next
+  read): the crossed pairs are counted, and no frame may be more than --max-distance frames
+  (default 16, about one cycle's frames) out of place.
 
-Usage: can_topic.py LOG FILE [--max-crossings N]
+Usage: can_topic.py LOG FILE [--max-distance N]
 Exit status 0 when they agree, 1 naming the first difference.
 """
 
@@ -75,6 +76,23 @@ def find_run(haystack: list, needle: list) -> int | None:
     return None
 
 
+def inversions(seq: list[int]) -> int:
+    """Pairs out of order (merge sort count)."""
+    if len(seq) < 2:
+        return 0
+    mid = len(seq) // 2
+    left, right = seq[:mid], seq[mid:]
+    count = inversions(left) + inversions(right)
+    left.sort()
+    right.sort()
+    j = 0
+    for x in left:
+        while j < len(right) and right[j] < x:
+            j += 1
+        count += j
+    return count
+
+
 def fmt(frame: tuple[int, bytes]) -> str:
     return f"{frame[0]:03X}#{frame[1].hex().upper()}"
 
@@ -83,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("log")
     p.add_argument("file")
-    p.add_argument("--max-crossings", type=int, default=50)
+    p.add_argument("--max-distance", type=int, default=16,
+                   help="frames a frame may be out of place in the merged order (one cycle)")
     a = p.parse_args(argv)
     log = read_log(a.log)
     topic = read_topic(a.file)
@@ -98,8 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         problems.append(f"/cannula/can frames recorded in the wrong direction: {wrong_dir}")
     log_master = [(k, f) for k, f in enumerate(log) if sender_is_master(f[0])]
     log_drives = [(k, f) for k, f in enumerate(log) if not sender_is_master(f[0])]
-    window = []
-    for name, mine, theirs in (("master (tx)", tx, log_master), ("drives (rx)", rx, log_drives)):
+    # Where each of the daemon's frames is in the log: per sender, an unbroken run.
+    position: dict[str, list[int]] = {}
+    for name, direction, mine, theirs in (("master (tx)", "tx", tx, log_master),
+                                          ("drives (rx)", "rx", rx, log_drives)):
         at = find_run([f for _, f in theirs], mine)
         if at is None:
             # Name the first frame where they part, from the best alignment at the start.
@@ -112,39 +133,26 @@ def main(argv: list[str] | None = None) -> int:
                 f"{len(mine)} is {fmt(mine[k]) if k < len(mine) else 'missing'}, the log has "
                 f"{fmt(seq[start + k]) if start + k < len(seq) else 'nothing'} there")
             continue
-        window.append((theirs[at][0], theirs[at + len(mine) - 1][0]))
+        position[direction] = [theirs[at + k][0] for k in range(len(mine))]
         print(f"{name}: {len(mine)} frames, the same and in the same order as the log's "
               f"{at + 1}..{at + len(mine)} of {len(theirs)}")
     if not problems:
-        # Merged order over the overlap: the log's frames in the window vs the topic's order.
-        lo, hi = max(w[0] for w in window), min(w[1] for w in window)
-        in_log = log[lo:hi + 1]
-        topic_frames = [(i, d) for _, i, d in topic]
-        at = find_run(topic_frames, in_log[:1]) if in_log else None
-        crossings = 0
-        if in_log and at is not None:
-            mine = topic_frames[at:at + len(in_log) + 8]
-            # Count adjacent swaps (bubble distance) between the two orders on the overlap.
-            ours = list(mine[:len(in_log)])
-            for k, f in enumerate(in_log):
-                if k < len(ours) and ours[k] == f:
-                    continue
-                # Find f a little later in ours and bubble it here: one swap per frame passed.
-                try:
-                    m = ours.index(f, k)
-                except ValueError:
-                    problems.append(f"frame {fmt(f)} of the log's overlap is not in the topic there")
-                    break
-                if sender_is_master(f[0]) == all(sender_is_master(g[0]) for g in ours[k:m]):
-                    problems.append(f"frames from one sender reordered at {fmt(f)}")
-                    break
-                crossings += m - k
-                ours.insert(k, ours.pop(m))
-            print(f"overlap: {len(in_log)} frames of both senders; {crossings} crossing(s) in "
-                  f"flight between master and drive frames")
-            if crossings > a.max_crossings:
-                problems.append(f"{crossings} crossings in the merged order, more than "
-                                f"--max-crossings {a.max_crossings}")
+        # Merged order: the log positions of the topic's frames, in the topic's order. Equal
+        # orders give an increasing sequence; each crossing in flight is one inversion.
+        cursor = {"tx": iter(position["tx"]), "rx": iter(position["rx"])}
+        merged = [next(cursor[direction]) for direction, _, _ in topic]
+        crossings = inversions(merged)
+        # How far out of place the worst frame is: log positions passed over in the topic.
+        distance, highest = 0, -1
+        for log_at in merged:
+            if log_at < highest:
+                distance = max(distance, highest - log_at)
+            highest = max(highest, log_at)
+        print(f"merged: {len(merged)} frames of both senders; {crossings} pair(s) crossed in "
+              f"flight between master and drive frames, the farthest {distance} frame(s)")
+        if distance > a.max_distance:
+            problems.append(f"a frame is {distance} frames out of place in the merged order, "
+                            f"more than --max-distance {a.max_distance} (one cycle's frames)")
     for problem in problems:
         print(f"can topic check failed: {problem}", file=sys.stderr)
     return 1 if problems else 0

@@ -27,7 +27,7 @@ import re
 import sys
 
 try:
-    from mcap.exceptions import EndOfFile
+    from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
     from mcap.reader import NonSeekingReader, make_reader
 except ImportError:  # pragma: no cover - reported to the caller
     print("mcap check: the PyPI package 'mcap' is not installed (hil/run installs it "
@@ -78,10 +78,12 @@ def read_state(
                 _schema, channel, message = next(messages)
             except StopIteration:
                 break
-            except EndOfFile:
+            except (EndOfFile, RecordLengthLimitExceeded):
                 if not partial:
                     raise
-                # A crash leaves no footer: what the complete chunks hold is what survived.
+                # A crash leaves no footer: what the complete chunks hold is what survived. The
+                # chunk being written when it came may still have its length placeholder
+                # (all ones), which the reader sees as an oversized record.
                 truncated = True
                 break
             count += 1

@@ -15,8 +15,15 @@ counting SYNC periods on the bus (a period starts at a SYNC):
   on the bus (the largest SYNC period around it), and every drive must then be in quick stop
   within --within periods of that command.
 
-Usage: quickstop.py LOG --node N (--emcy | --heartbeat-lost --consumer-ms T --period-ms P)
-                    [--nodes 1-6] [--within 2]
+With --emcy and --mcap FILE (the daemon's recording), the daemon's own reaction is measured on
+its /cannula/can topic, which holds frames in the order its loop read and sent them: from the
+EMCY it read, its first quick-stop command to every drive must go out within --within cycles
+(SYNCs it sent). The drives' answers on the bus must then come within --report-within SYNC
+periods (default: --within): inside the emulated guest the simulated drives answer several
+SYNCs late, which is the emulation's lag, not the daemon's, so the guest scenario gives more.
+
+Usage: quickstop.py LOG --node N (--emcy [--mcap FILE] | --heartbeat-lost --consumer-ms T
+                    --period-ms P) [--nodes 1-6] [--within 2] [--report-within K]
 Exit status 0 when it holds, 1 with the problem on the last line of stderr.
 """
 
@@ -80,12 +87,49 @@ def every_drive_stopped(frames, start: int, nodes, faulted: int | None, within: 
     return max(stopped.values())
 
 
+def daemon_reaction(path: str, node: int, nodes, problems: list[str]) -> int | None:
+    """SYNCs the daemon sent between reading node's EMCY and commanding quick stop to every
+    drive (the faulted one: disable voltage or quick stop), from its /cannula/can topic."""
+    import json
+
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        rows = [json.loads(m.data) for _s, _c, m in
+                reader.iter_messages(topics=["/cannula/can"], log_time_order=False)]
+    start = next((i for i, r in enumerate(rows) if r["direction"] == "rx"
+                  and r["id"] == 0x80 + node and len(r["data"]) == 8 and r["data"][:2] != [0, 0]),
+                 None)
+    if start is None:
+        problems.append(f"no EMCY from node {node} in {path}'s /cannula/can")
+        return None
+    syncs, commanded = 0, set()
+    for r in rows[start + 1:]:
+        if r["direction"] != "tx":
+            continue
+        if r["id"] == SYNC:
+            syncs += 1
+        n = r["id"] - 0x200
+        if n in nodes and len(r["data"]) >= 2:
+            cw = r["data"][0] | r["data"][1] << 8
+            if quick_stop_command(cw):
+                commanded.add(n)
+            if len(commanded) == len(nodes):
+                return syncs
+    problems.append(f"the daemon never commanded quick stop to drive(s) "
+                    f"{sorted(set(nodes) - commanded)} after the EMCY")
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("log")
     p.add_argument("--node", type=int, required=True)
     p.add_argument("--nodes", type=nodes_arg, default=nodes_arg("1-6"))
     p.add_argument("--within", type=int, default=2)
+    p.add_argument("--report-within", type=int)
+    p.add_argument("--mcap")
     kind = p.add_mutually_exclusive_group(required=True)
     kind.add_argument("--emcy", action="store_true")
     kind.add_argument("--heartbeat-lost", action="store_true")
@@ -102,7 +146,16 @@ def main(argv: list[str] | None = None) -> int:
             problems.append(f"no EMCY with an error code from node {a.node} in {a.log}")
         else:
             code = int.from_bytes(frames[trigger][2][:2], "little")
-            took = every_drive_stopped(frames, trigger, a.nodes, a.node, a.within, problems)
+            if a.mcap:
+                reaction = daemon_reaction(a.mcap, a.node, a.nodes, problems)
+                if reaction is not None:
+                    print(f"the daemon commanded quick stop to every drive {reaction} cycle(s) "
+                          f"after it read the EMCY")
+                    if reaction > a.within:
+                        problems.append(f"the daemon commanded quick stop {reaction} cycles "
+                                        f"after reading the EMCY, more than {a.within}")
+            took = every_drive_stopped(frames, trigger, a.nodes, a.node,
+                                       a.report_within or a.within, problems)
             if took is not None:
                 print(f"EMCY 0x{code:04X} from node {a.node}: every drive in quick stop "
                       f"(node {a.node} in fault) {took} SYNC period(s) after it")

@@ -255,6 +255,17 @@ class McapStateCheck(unittest.TestCase):
         # The last chunk never reached the file: some messages are lost, not all.
         self.assertTrue(0 < int(summary["messages"]) < 200, summary)
 
+    def test_partial_file_ending_in_a_chunk_being_written_reads_linearly(self):
+        # What the daemon's recorder leaves when killed mid-chunk: a chunk record whose length
+        # is still the placeholder (all ones).
+        path = self.write(range(200), finish=False)
+        with open(path, "ab") as f:
+            f.write(b"\x06" + b"\xff" * 8 + b"\x00" * 16)
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+            self.assertEqual(mcap_state.main([path, "--partial"]), 0)
+        self.assertIn("truncated=True", out.getvalue())
+
     def test_corrupt_file_is_a_finding_not_a_crash(self):
         path = self.write(range(50))
         with open(path, "r+b") as f:

@@ -61,9 +61,9 @@ ctl() { "$CANNULA_BIN" ctl --socket "$socket" "$@"; }
 wait_for 30 "the daemon to answer" ctl status >/dev/null 2>&1
 
 status() { ctl --json status; }
+holding() { status | jq -e '.result.mode == "hold"' >/dev/null; }
 ctl enable
-wait_for 10 "hold" bash -c "$(declare -f ctl status); status | jq -e '.result.mode == \"hold\"' >/dev/null" \
-    CANNULA_BIN="$CANNULA_BIN" socket="$socket"
+wait_for 10 "the daemon to hold after enable" holding
 ctl home --wait --wait-timeout 60
 read -r bx by bz < <(status | jq -r '.result.tip.position_mm | map(tostring) | join(" ")')
 n=0
