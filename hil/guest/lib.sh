@@ -145,20 +145,29 @@ hil_wait_until() {
 export HIL_DAEMON_CONFIG=/hil/cannula-vcan.toml
 export HIL_SOCKET=/tmp/cannula.sock
 
+# True once the simulator hil_sim_start spawned runs its drives; fails the scenario if it died.
+hil_sim_up() {
+    hil_running "$hil_sim_name" ||
+        hil_fail "cannula sim ($hil_sim_name) exited: $(tail -n 1 "$HIL_OUT/$hil_sim_name.log")"
+    grep -qs "simulated drives running" "$HIL_OUT/$hil_sim_name.log"
+}
+
 hil_sim_start() {
     hil_sim_name=$1
     shift
     hil_spawn "$hil_sim_name" cannula sim --bus "$HIL_BUS" --config "$HIL_DAEMON_CONFIG" "$@"
-    hil_sim_up() {
-        hil_running "$hil_sim_name" ||
-            hil_fail "cannula sim ($hil_sim_name) exited: $(tail -n 1 "$HIL_OUT/$hil_sim_name.log")"
-        grep -qs "simulated drives running" "$HIL_OUT/$hil_sim_name.log"
-    }
     hil_wait_until 30 "cannula sim ($hil_sim_name) to start" hil_sim_up
 }
 
 hil_ctl() {
     cannula ctl --socket "$HIL_SOCKET" "$@"
+}
+
+# True once the daemon hil_daemon_start spawned answers; fails the scenario if it died.
+hil_daemon_up() {
+    hil_running "$hil_daemon_name" ||
+        hil_fail "cannula run ($hil_daemon_name) exited: $(grep -v '^ *$' "$HIL_OUT/$hil_daemon_name.log" | tail -n 1)"
+    [ -S "$HIL_SOCKET" ] && hil_ctl status >/dev/null 2>&1
 }
 
 hil_daemon_start() {
@@ -168,11 +177,6 @@ hil_daemon_start() {
     mkdir -p "$HIL_OUT/rec"
     hil_spawn "$hil_daemon_name" cannula run --config "$HIL_DAEMON_CONFIG" --socket "$HIL_SOCKET" \
         --record-dir "$HIL_OUT/rec" --no-realtime "$@"
-    hil_daemon_up() {
-        hil_running "$hil_daemon_name" ||
-            hil_fail "cannula run ($hil_daemon_name) exited: $(grep -v '^ *$' "$HIL_OUT/$hil_daemon_name.log" | tail -n 1)"
-        [ -S "$HIL_SOCKET" ] && hil_ctl status >/dev/null 2>&1
-    }
     hil_wait_until 60 "cannula run ($hil_daemon_name) to bring up the drives and answer" hil_daemon_up
 }
 
@@ -190,6 +194,7 @@ hil_jq() {
 
 hil_tip_error() {
     hil_status
+    # shellcheck disable=SC2034 # read by the scenarios
     HIL_TIP_ERROR=$(printf '%s\n' "$HIL_STATUS_JSON" | jq -r --argjson x "$1" --argjson y "$2" --argjson z "$3" \
         '.result.tip.position_mm | [.[0] - $x, .[1] - $y, .[2] - $z] | map(. * .) | add | sqrt')
 }

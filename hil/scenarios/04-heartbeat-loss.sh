@@ -62,8 +62,9 @@ hil_ctl enable || true
 sleep 1
 hil_status
 echo "after reset-fault and enable: mode $(hil_jq .result.mode), enabled $(hil_jq .result.enabled), fault $(hil_jq .result.fault)"
-[ "$(hil_jq .result.mode)" != hold ] && [ "$(hil_jq .result.enabled)" != true ] ||
+if [ "$(hil_jq .result.mode)" = hold ] || [ "$(hil_jq .result.enabled)" = true ]; then
     hil_fail "the daemon enabled again although node $LOST_NODE's heartbeat is still missing"
+fi
 # shellcheck disable=SC2086
 if out=$(hil_ctl move-tip $target --wait 2>&1); then
     hil_fail "move-tip was accepted with node $LOST_NODE's heartbeat still missing: $out"
