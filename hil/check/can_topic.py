@@ -12,10 +12,11 @@ the frames it sends ("tx") and receives ("rx") on /cannula/can. Over the time bo
   580-5FF, heartbeats 700-77E) against the daemon's rx frames;
 * merged, both sequences interleave the same way except where a drive's frame and the master's
   crossed in flight (the daemon reads what arrived during its own transmit burst at its next
-  read): the crossed pairs are counted, and no frame may be more than --max-distance frames
-  (default 16, about one cycle's frames) out of place.
+  read): the crossed pairs are counted, and no frame may cross more than --max-crossed frames
+  of the other sender (default 12, about one cycle's: six RPDO1s, SYNC and a heartbeat from
+  the master; six TPDO1s and six heartbeats from the drives).
 
-Usage: can_topic.py LOG FILE [--max-distance N]
+Usage: can_topic.py LOG FILE [--max-crossed N]
 Exit status 0 when they agree, 1 naming the first difference.
 """
 
@@ -101,8 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("log")
     p.add_argument("file")
-    p.add_argument("--max-distance", type=int, default=16,
-                   help="frames a frame may be out of place in the merged order (one cycle)")
+    p.add_argument("--max-crossed", type=int, default=12,
+                   help="frames of the other sender one frame may cross (about one cycle's)")
     a = p.parse_args(argv)
     log = read_log(a.log)
     topic = read_topic(a.file)
@@ -142,17 +143,25 @@ def main(argv: list[str] | None = None) -> int:
         cursor = {"tx": iter(position["tx"]), "rx": iter(position["rx"])}
         merged = [next(cursor[direction]) for direction, _, _ in topic]
         crossings = inversions(merged)
-        # How far out of place the worst frame is: log positions passed over in the topic.
-        distance, highest = 0, -1
-        for log_at in merged:
-            if log_at < highest:
-                distance = max(distance, highest - log_at)
-            highest = max(highest, log_at)
+        # The most frames of the other sender that one frame was crossed by: for a frame at
+        # log position p, the other sender's frames before it in the topic but after it in the
+        # log (per-sender order holds, so that is a count of positions).
+        import bisect
+        others = {"tx": position["rx"], "rx": position["tx"]}
+        seen = {"tx": 0, "rx": 0}
+        worst = {"tx": 0, "rx": 0}
+        for (direction, _, _), log_at in zip(topic, merged):
+            other = "rx" if direction == "tx" else "tx"
+            crossed = seen[other] - bisect.bisect_left(others[direction], log_at, 0, seen[other])
+            worst[direction] = max(worst[direction], crossed)
+            seen[direction] += 1
         print(f"merged: {len(merged)} frames of both senders; {crossings} pair(s) crossed in "
-              f"flight between master and drive frames, the farthest {distance} frame(s)")
-        if distance > a.max_distance:
-            problems.append(f"a frame is {distance} frames out of place in the merged order, "
-                            f"more than --max-distance {a.max_distance} (one cycle's frames)")
+              f"flight; at most {worst['rx']} master frame(s) crossed by one drive frame, "
+              f"{worst['tx']} drive frame(s) by one master frame")
+        farthest = max(worst.values())
+        if farthest > a.max_crossed:
+            problems.append(f"one frame crossed {farthest} frames of the other sender in the "
+                            f"merged order, more than --max-crossed {a.max_crossed} (a cycle's)")
     for problem in problems:
         print(f"can topic check failed: {problem}", file=sys.stderr)
     return 1 if problems else 0

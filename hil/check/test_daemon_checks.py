@@ -190,13 +190,13 @@ class McapChecks(unittest.TestCase):
         crossed = frames[:4] + [frames[5], frames[4]] + frames[6:]
         log = bus.write(self)
         self.assertEqual(run(can_topic.main, log, self.write(frames=crossed))[0], 0)
-        status, err = run(can_topic.main, log, self.write(frames=crossed), "--max-distance", "0")
-        self.assertIn("a frame is 1 frames out of place", err)
-        # Cycle 0's TPDO read after all of cycle 1's master frames: 3 out of place.
+        status, err = run(can_topic.main, log, self.write(frames=crossed), "--max-crossed", "0")
+        self.assertIn("one frame crossed 1 frames of the other sender", err)
+        # Cycle 0's TPDO read after all of cycle 1's master frames: it crossed 3.
         far = frames[:4] + frames[5:8] + [frames[4]] + frames[8:]
         self.assertEqual(run(can_topic.main, log, self.write(frames=far))[0], 0)
-        self.assertIn("a frame is 3 frames out of place",
-                      run(can_topic.main, log, self.write(frames=far), "--max-distance", "2")[1])
+        self.assertIn("one frame crossed 3 frames",
+                      run(can_topic.main, log, self.write(frames=far), "--max-crossed", "2")[1])
 
 
 if __name__ == "__main__":
