@@ -28,8 +28,9 @@ TOLERANCE_MM=0.05
 export RUST_BACKTRACE=0 NO_COLOR=1
 
 # The HIL configuration on the UDP bus at the bench rate (500 Hz: this is the host, not the
-# emulated guest).
+# emulated guest) and the bench's heartbeat timing (the guest's is relaxed for emulation).
 sed -e 's|^interface = "vcan0"|interface = "'"$bus"'"|' \
+    -e '/^drive_heartbeat_ms = /d' -e '/^heartbeat_timeout_ms = /d' \
     -e "s|^rate_hz = .*|rate_hz = $(sed -n 's/^rate_hz = //p' "$hil/../config/default.toml")|" \
     "$hil/cannula-vcan.toml" >"$config"
 grep -q "^interface = \"$bus\"" "$config" || { echo "could not set the UDP bus in $config"; exit 1; }
