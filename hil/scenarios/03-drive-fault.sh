@@ -10,9 +10,9 @@
 #      "faulted"; a new motion command is refused while the fault stands.
 #   3. `reset-fault` clears it (the drive's fault reset), `enable` and `home --wait` complete,
 #      and a `move-tip --wait` reaches its target within tolerance: the robot recovered.
-# The host check measures on candump's log that every drive reported quick stop (node 3: fault)
-# within two SYNC periods of the EMCY, and finds the EMCY and the fault in the recording's
-# /cannula/events.
+# The host check measures that the daemon commanded quick stop to every drive within two cycles
+# of reading the EMCY (on its own /cannula/can record), that every drive then reported quick stop
+# (node 3: fault) on candump's log, and finds the EMCY and the fault in /cannula/events.
 # Why: one drive's fault must stop every tube at once (the tubes are nested: one stopping alone
 # would strain the others), and the operator must be able to recover without a restart.
 #
