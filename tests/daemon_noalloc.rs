@@ -12,9 +12,9 @@ use std::cell::Cell;
 use std::time::Duration;
 
 use cannula::control::bus_tap::RecordingBus;
-use cannula::control::cycle::{ControlCycle, CycleSetup, LoopRings};
+use cannula::control::cycle::{ring_pair, ControlCycle, CycleSetup};
 use cannula::control::daemon::{home_joints, loop_axes, wait_until};
-use cannula::control::handle::{HandleRings, LoopHandle, Planning};
+use cannula::control::handle::{LoopHandle, Planning};
 use cannula::control::rt::{monotonic_ns, PeriodicTimer};
 use cannula::control::safety::Safety;
 use cannula::control::tip_path::{JointRateLimits, MAX_JOINTS};
@@ -258,18 +258,10 @@ fn a_full_session_of_cycles_neither_allocates_nor_frees() {
     let mut network = DriveNetwork::new(bus, net_cfg).unwrap();
     network.bring_up().expect("bring-up on the simulator");
 
-    let (commands_tx, commands_rx) = rtrb::RingBuffer::new(64);
-    let (acks_tx, acks_rx) = rtrb::RingBuffer::new(64);
-    let (status_tx, status_rx) = rtrb::RingBuffer::new(1024);
-    let (retired_tx, retired_rx) = rtrb::RingBuffer::new(64);
+    let (loop_rings, handle_rings) = ring_pair();
     let home = home_joints(&model, &config.control).unwrap();
     let (handle, pump) = LoopHandle::new(
-        HandleRings {
-            commands: commands_tx,
-            acks: acks_rx,
-            status: status_rx,
-            retired: retired_rx,
-        },
+        handle_rings,
         Planning {
             model: model.clone(),
             safety,
@@ -296,12 +288,7 @@ fn a_full_session_of_cycles_neither_allocates_nor_frees() {
             axes,
             control: config.control.clone(),
             network,
-            rings: LoopRings {
-                commands: commands_rx,
-                acks: acks_tx,
-                status: status_tx,
-                retired: retired_tx,
-            },
+            rings: loop_rings,
             recorder: Some(loop_recorder),
         },
         monotonic_ns(),

@@ -39,6 +39,29 @@ pub struct LoopRings {
     pub retired: rtrb::Producer<Box<JointTrajectory>>,
 }
 
+/// Both ends of every ring between the loop and the async side: commands (64), acks (64),
+/// status (1024 cycles, 2 s at 500 Hz: the async side only needs the latest), retired plans (64).
+pub fn ring_pair() -> (LoopRings, super::handle::HandleRings) {
+    let (commands_tx, commands_rx) = rtrb::RingBuffer::<Envelope>::new(64);
+    let (acks_tx, acks_rx) = rtrb::RingBuffer::new(64);
+    let (status_tx, status_rx) = rtrb::RingBuffer::new(1024);
+    let (retired_tx, retired_rx) = rtrb::RingBuffer::new(64);
+    (
+        LoopRings {
+            commands: commands_rx,
+            acks: acks_tx,
+            status: status_tx,
+            retired: retired_tx,
+        },
+        super::handle::HandleRings {
+            commands: commands_tx,
+            acks: acks_rx,
+            status: status_rx,
+            retired: retired_rx,
+        },
+    )
+}
+
 /// Most commands taken per cycle (the rest wait for the next cycle).
 const COMMANDS_PER_CYCLE: usize = 8;
 

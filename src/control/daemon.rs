@@ -13,10 +13,9 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use super::command::Envelope;
 use super::config::ControlConfig;
-use super::cycle::{ControlCycle, CycleSetup, CycleTiming, LoopRings};
-use super::handle::{HandleRings, LoopHandle, Planning};
+use super::cycle::{ring_pair, ControlCycle, CycleSetup, CycleTiming};
+use super::handle::{LoopHandle, Planning};
 use super::rt::{acquire_realtime, monotonic_ns, PeriodicTimer, RtRequest};
 use super::safety::Safety;
 use super::tip_path::{JointRateLimits, MAX_JOINTS};
@@ -178,10 +177,7 @@ impl Daemon {
         network.bring_up().context("bringing up the drives")?;
         tracing::info!("every drive is in operation enabled (CSP); handing over to the loop");
 
-        let (commands_tx, commands_rx) = rtrb::RingBuffer::<Envelope>::new(64);
-        let (acks_tx, acks_rx) = rtrb::RingBuffer::new(64);
-        let (status_tx, status_rx) = rtrb::RingBuffer::new(1024);
-        let (retired_tx, retired_rx) = rtrb::RingBuffer::new(64);
+        let (loop_rings, handle_rings) = ring_pair();
         let planning = Planning {
             model: model.clone(),
             safety,
@@ -192,12 +188,7 @@ impl Daemon {
             seeds: model.seed_table(4096),
         };
         let (handle, pump) = LoopHandle::new(
-            HandleRings {
-                commands: commands_tx,
-                acks: acks_rx,
-                status: status_rx,
-                retired: retired_rx,
-            },
+            handle_rings,
             planning,
             recorder.as_ref().map(|r| r.handle()),
         );
@@ -209,12 +200,7 @@ impl Daemon {
             axes,
             control: config.control.clone(),
             network,
-            rings: LoopRings {
-                commands: commands_rx,
-                acks: acks_tx,
-                status: status_tx,
-                retired: retired_tx,
-            },
+            rings: loop_rings,
             recorder: loop_recorder,
         };
         let stop = Arc::new(AtomicBool::new(false));
