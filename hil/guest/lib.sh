@@ -199,6 +199,26 @@ hil_tip_error() {
         '.result.tip.position_mm | [.[0] - $x, .[1] - $y, .[2] - $z] | map(. * .) | add | sqrt')
 }
 
+# Enable the drives (wait for hold) and home (wait for it to finish); the status after it is in
+# HIL_STATUS_JSON. Every daemon scenario starts this way.
+hil_enable_and_home() {
+    hil_reply=$(hil_ctl enable 2>&1) || hil_fail "cannula ctl enable: $hil_reply"
+    hil_wait_status 30 '.result.mode == "hold" and .result.enabled'
+    hil_reply=$(hil_ctl home --wait --wait-timeout 120 2>&1) || hil_fail "cannula ctl home --wait: $hil_reply"
+    hil_status
+}
+
+# HIL_TARGET="x y z": the measured tip now plus the offset DX DY DZ (mm), to 0.1 um.
+hil_tip_offset() {
+    hil_status
+    hil_here=$(hil_jq '.result.tip.position_mm | map(tostring) | join(" ")')
+    # shellcheck disable=SC2086 # three numbers
+    set -- "$1" "$2" "$3" $hil_here
+    # shellcheck disable=SC2034 # read by the scenarios
+    HIL_TARGET=$(awk -v dx="$1" -v dy="$2" -v dz="$3" -v x="$4" -v y="$5" -v z="$6" \
+        'BEGIN { printf "%.4f %.4f %.4f", x + dx, y + dy, z + dz }')
+}
+
 hil_sim_signal() {
     hil_pid "$1"
     kill -"$2" "$hil_p" || hil_fail "kill -$2 $1 (pid $hil_p) failed"

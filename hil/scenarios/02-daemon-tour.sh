@@ -26,10 +26,7 @@ hil_status
 [ "$(hil_jq .result.homed)" = false ] || hil_fail "the daemon says homed before homing"
 
 hil_step "enable and home"
-out=$(hil_ctl enable 2>&1) || hil_fail "cannula ctl enable: $out"
-hil_wait_status 30 '.result.mode == "hold" and .result.enabled'
-out=$(hil_ctl home --wait --wait-timeout 120 2>&1) || hil_fail "cannula ctl home --wait: $out"
-hil_status
+hil_enable_and_home
 [ "$(hil_jq .result.homed)" = true ] || hil_fail "home completed but the status is not homed"
 base=$(hil_jq '.result.tip.position_mm | map(tostring) | join(" ")')
 # shellcheck disable=SC2086 # three numbers

@@ -19,14 +19,9 @@ TOLERANCE_MM=0.05
 hil_step "simulated drives and the first daemon"
 hil_sim_start sim
 hil_daemon_start daemon1
-out=$(hil_ctl enable 2>&1) || hil_fail "cannula ctl enable: $out"
-hil_wait_status 30 '.result.mode == "hold"'
-out=$(hil_ctl home --wait --wait-timeout 120 2>&1) || hil_fail "cannula ctl home --wait: $out"
-hil_status
-base=$(hil_jq '.result.tip.position_mm | map(tostring) | join(" ")')
-# shellcheck disable=SC2086
-set -- $base
-target=$(awk -v x="$1" -v y="$2" -v z="$3" 'BEGIN { printf "%.4f %.4f %.4f", x - 3, y, z + 2 }')
+hil_enable_and_home
+hil_tip_offset -3 0 2
+target=$HIL_TARGET
 # shellcheck disable=SC2086
 out=$(hil_ctl move-tip $target --speed 0.5 2>&1) || hil_fail "cannula ctl move-tip: $out"
 hil_wait_status 30 '.result.motion != null'

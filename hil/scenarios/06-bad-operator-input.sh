@@ -22,14 +22,9 @@ TOLERANCE_MM=0.05
 hil_step "simulated drives and daemon on $HIL_BUS"
 hil_sim_start sim
 hil_daemon_start daemon
-out=$(hil_ctl enable 2>&1) || hil_fail "cannula ctl enable: $out"
-hil_wait_status 30 '.result.mode == "hold"'
-out=$(hil_ctl home --wait --wait-timeout 120 2>&1) || hil_fail "cannula ctl home --wait: $out"
-hil_status
-base=$(hil_jq '.result.tip.position_mm | map(tostring) | join(" ")')
-# shellcheck disable=SC2086
-set -- $base
-target=$(awk -v x="$1" -v y="$2" -v z="$3" 'BEGIN { printf "%.4f %.4f %.4f", x, y - 2, z + 2 }')
+hil_enable_and_home
+hil_tip_offset 0 -2 2
+target=$HIL_TARGET
 
 hil_step "slow move-tip to $target"
 # shellcheck disable=SC2086
