@@ -193,22 +193,6 @@ pub struct ControlCycle {
     leaked_plans: u64,
 }
 
-fn joint(q: &Joints, j: usize) -> f64 {
-    if j < q.n {
-        q.beta_mm[j]
-    } else {
-        q.alpha_rad[j - q.n]
-    }
-}
-
-fn set_joint(q: &mut Joints, j: usize, v: f64) {
-    if j < q.n {
-        q.beta_mm[j] = v;
-    } else {
-        q.alpha_rad[j - q.n] = v;
-    }
-}
-
 fn wall_clock_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -366,7 +350,7 @@ impl ControlCycle {
             match self.network.status(j) {
                 Some(status) if status.last_feedback.is_some() => {
                     let v = self.axes[j].from_counts(status.actual_position);
-                    set_joint(&mut self.measured, j, v);
+                    self.measured.set_joint(j, v);
                 }
                 _ => complete = false,
             }
@@ -545,7 +529,7 @@ impl ControlCycle {
     }
 
     fn same_joints(a: &Joints, b: &Joints) -> bool {
-        (0..2 * a.n).all(|j| (joint(a, j) - joint(b, j)).abs() < 1e-9)
+        (0..2 * a.n).all(|j| (a.joint(j) - b.joint(j)).abs() < 1e-9)
     }
 
     fn apply(&mut self, command: LoopCommand, now_ns: u64) -> Result<(), LoopRefusal> {
@@ -936,14 +920,14 @@ impl ControlCycle {
                     let deadline = *settle_deadline_ns.get_or_insert(now_ns + settle_ns);
                     let target = sample.joints;
                     let arrived = (0..2 * self.n).all(|j| {
-                        (joint(&self.measured, j) - joint(&target, j)).abs()
+                        (self.measured.joint(j) - target.joint(j)).abs()
                             <= self.control.arrival_tolerance_joint
                     });
                     if arrived {
                         finished = Some((MotionOutcome::Completed, None));
                     } else if now_ns > deadline {
                         let error = (0..2 * self.n)
-                            .map(|j| (joint(&self.measured, j) - joint(&target, j)).abs())
+                            .map(|j| (self.measured.joint(j) - target.joint(j)).abs())
                             .fold(0.0, f64::max);
                         finished = Some((
                             MotionOutcome::Stopped,
@@ -988,7 +972,7 @@ impl ControlCycle {
                     } else {
                         0.0
                     };
-                    set_joint(&mut q, j, joint(from, j) + travel);
+                    q.set_joint(j, from.joint(j) + travel);
                 }
                 self.model.clamp_to_feasible(&mut q);
                 self.commanded = q;
@@ -1005,7 +989,7 @@ impl ControlCycle {
             self.end_motion(outcome, reason);
         }
         for j in 0..2 * self.n {
-            self.commanded_velocity[j] = (joint(&self.commanded, j) - joint(&previous, j)) / dt;
+            self.commanded_velocity[j] = (self.commanded.joint(j) - previous.joint(j)) / dt;
         }
         // The safe set, every cycle, on what is about to be commanded.
         let solution = match solution {
@@ -1050,7 +1034,7 @@ impl ControlCycle {
                 let mut q = self.commanded;
                 for j in 0..2 * self.n {
                     let limited = v[j].clamp(-self.rates.velocity[j], self.rates.velocity[j]);
-                    set_joint(&mut q, j, joint(&self.commanded, j) + limited * dt);
+                    q.set_joint(j, self.commanded.joint(j) + limited * dt);
                 }
                 self.model.clamp_to_feasible(&mut q);
                 self.commanded = q;
@@ -1081,7 +1065,7 @@ impl ControlCycle {
                 // Slow the whole step (tip direction kept) when a joint would be too fast.
                 let mut scale: f64 = 1.0;
                 for j in 0..2 * self.n {
-                    let speed = (joint(&ik.joints, j) - joint(&self.commanded, j)).abs() / dt;
+                    let speed = (ik.joints.joint(j) - self.commanded.joint(j)).abs() / dt;
                     if speed > self.rates.velocity[j] {
                         scale = scale.min(self.rates.velocity[j] / speed);
                     }
@@ -1092,8 +1076,8 @@ impl ControlCycle {
                 }
                 let mut q = self.commanded;
                 for j in 0..2 * self.n {
-                    let a = joint(&self.commanded, j);
-                    set_joint(&mut q, j, a + (joint(&ik.joints, j) - a) * scale);
+                    let a = self.commanded.joint(j);
+                    q.set_joint(j, a + (ik.joints.joint(j) - a) * scale);
                 }
                 self.model.clamp_to_feasible(&mut q);
                 self.commanded = q;
@@ -1107,7 +1091,7 @@ impl ControlCycle {
     fn send_targets(&mut self, now_ns: u64) {
         let driving = matches!(self.power, Power::Enabled);
         for j in 0..2 * self.n {
-            let value = joint(&self.commanded, j);
+            let value = self.commanded.joint(j);
             match self.axes[j].to_counts(value) {
                 Ok(counts) => self.network.set_target(j, counts),
                 Err(_) if driving => {

@@ -85,8 +85,8 @@ impl JointTrajectory {
         for j in 0..MAX_JOINTS {
             let used = j < dofs;
             input.enabled[j] = used;
-            input.current_position[j] = if used { joint(start, j) } else { 0.0 };
-            input.target_position[j] = if used { joint(target, j) } else { 0.0 };
+            input.current_position[j] = if used { start.joint(j) } else { 0.0 };
+            input.target_position[j] = if used { target.joint(j) } else { 0.0 };
             input.current_velocity[j] = 0.0;
             input.current_acceleration[j] = 0.0;
             input.target_velocity[j] = 0.0;
@@ -148,14 +148,6 @@ impl JointTrajectory {
     }
 }
 
-fn joint(q: &Joints, j: usize) -> f64 {
-    if j < q.n {
-        q.beta_mm[j]
-    } else {
-        q.alpha_rad[j - q.n]
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -188,10 +180,7 @@ mod tests {
         );
         let end = plan.sample(d);
         for j in 0..6 {
-            assert!(
-                (joint(&end.joints, j) - joint(&b, j)).abs() < 1e-9,
-                "joint {j}"
-            );
+            assert!((end.joints.joint(j) - b.joint(j)).abs() < 1e-9, "joint {j}");
             assert!(end.velocity[j].abs() < 1e-9);
         }
         // Phase synchronisation: at every instant each joint has covered the same fraction.
@@ -199,7 +188,7 @@ mod tests {
             let s = plan.sample(d * k as f64 / 20.0);
             let frac0 = (s.joints.beta_mm[0] - a.beta_mm[0]) / (b.beta_mm[0] - a.beta_mm[0]);
             for j in 0..6 {
-                let f = (joint(&s.joints, j) - joint(&a, j)) / (joint(&b, j) - joint(&a, j));
+                let f = (s.joints.joint(j) - a.joint(j)) / (b.joint(j) - a.joint(j));
                 assert!(
                     (f - frac0).abs() < 1e-6,
                     "joint {j} at {f}, joint 0 at {frac0}"

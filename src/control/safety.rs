@@ -11,7 +11,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::tip_path::{TipPath, MAX_JOINTS};
+use super::tip_path::TipPath;
 use crate::kinematics::{
     ForwardSolution, IkOptions, Joints, KinError, LimitError, Model, MAX_TUBES,
 };
@@ -330,16 +330,6 @@ impl Safety {
             theta[..n].copy_from_slice(solution.theta());
         }
         Ok(())
-    }
-}
-
-/// Joint `j` of `q` in loop order (extensions, then rotations).
-pub fn joint_value(q: &Joints, j: usize) -> f64 {
-    debug_assert!(j < MAX_JOINTS);
-    if j < q.n {
-        q.beta_mm[j]
-    } else {
-        q.alpha_rad[j - q.n]
     }
 }
 

@@ -272,7 +272,7 @@ impl TipMotion {
             if ds > 1e-15 {
                 let mut lowest = 0.0f64;
                 for j in 0..2 * n {
-                    let (new, old) = joint_pair(&ik.joints, &self.joints, j);
+                    let (new, old) = (&ik.joints.joint(j), &self.joints.joint(j));
                     let g = (new - old) / ds;
                     dq_ds[j] = g.abs();
                     if g.abs() < 1e-12 {
@@ -330,7 +330,7 @@ impl TipMotion {
             });
         }
         for j in 0..2 * n {
-            let (new, old) = joint_pair(&ik.joints, &self.joints, j);
+            let (new, old) = (&ik.joints.joint(j), &self.joints.joint(j));
             self.joint_velocity[j] = (new - old) / dt;
         }
         if s_next > self.s {
@@ -378,16 +378,6 @@ impl TipMotion {
             finished: false,
             stopped: true,
         })
-    }
-}
-
-/// Joint `j` in loop order from two configurations: extensions first, then rotations.
-fn joint_pair(new: &Joints, old: &Joints, j: usize) -> (f64, f64) {
-    let n = new.n;
-    if j < n {
-        (new.beta_mm[j], old.beta_mm[j])
-    } else {
-        (new.alpha_rad[j - n], old.alpha_rad[j - n])
     }
 }
 
@@ -541,7 +531,7 @@ mod tests {
         let mut prev = start_q;
         for s in &steps {
             for j in 0..6 {
-                let (new, old) = joint_pair(&s.joints, &prev, j);
+                let (new, old) = (&s.joints.joint(j), &prev.joint(j));
                 let v = (new - old).abs() / 0.002;
                 assert!(v <= slow.velocity[j] * (1.0 + 1e-6), "joint {j} at {v}/s");
             }

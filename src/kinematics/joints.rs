@@ -50,6 +50,24 @@ impl Joints {
     pub fn alpha(&self) -> &[f64] {
         &self.alpha_rad[..self.n]
     }
+
+    /// Joint `j` in the controller's loop order: extensions of tubes 1..n, then rotations.
+    pub fn joint(&self, j: usize) -> f64 {
+        if j < self.n {
+            self.beta_mm[j]
+        } else {
+            self.alpha_rad[j - self.n]
+        }
+    }
+
+    /// Sets joint `j` in loop order (see [`Joints::joint`]).
+    pub fn set_joint(&mut self, j: usize, value: f64) {
+        if j < self.n {
+            self.beta_mm[j] = value;
+        } else {
+            self.alpha_rad[j - self.n] = value;
+        }
+    }
 }
 
 /// A joint configuration outside the feasible set, naming the tube and the bound.
@@ -224,5 +242,21 @@ impl Model {
         }
         self.clamp_to_feasible(&mut q);
         q
+    }
+}
+
+#[cfg(test)]
+mod loop_order_tests {
+    use super::Joints;
+
+    #[test]
+    fn loop_order_is_extensions_then_rotations() {
+        let mut q = Joints::new(&[-3.0, -2.0, -1.0], &[0.1, 0.2, 0.3]).unwrap();
+        let order: Vec<f64> = (0..6).map(|j| q.joint(j)).collect();
+        assert_eq!(order, [-3.0, -2.0, -1.0, 0.1, 0.2, 0.3]);
+        q.set_joint(1, -5.0);
+        q.set_joint(4, 0.7);
+        assert_eq!(q.beta(), [-3.0, -5.0, -1.0]);
+        assert_eq!(q.alpha(), [0.1, 0.7, 0.3]);
     }
 }
