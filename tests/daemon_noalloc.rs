@@ -91,19 +91,6 @@ fn the_counter_sees_an_allocation_and_a_free() {
     assert_eq!(counted, 2, "counting continued after disarming");
 }
 
-fn rates(axes: &[cannula::cia402::AxisConfig], fraction: f64, n: usize) -> JointRateLimits {
-    let mut rates = JointRateLimits {
-        velocity: [1.0; MAX_JOINTS],
-        acceleration: [1.0; MAX_JOINTS],
-        n_tubes: n,
-    };
-    for (j, a) in axes.iter().enumerate().take(2 * n) {
-        rates.velocity[j] = a.max_velocity * fraction;
-        rates.acceleration[j] = a.max_acceleration * fraction;
-    }
-    rates
-}
-
 /// The operator's side of the run: every mode of the loop, with replies checked.
 async fn operator_script(handle: LoopHandle) -> Result<u32, String> {
     let exec = |c: Command| {
@@ -240,7 +227,7 @@ fn a_full_session_of_cycles_neither_allocates_nor_frees() {
     let n = model.tube_count();
     let axes = loop_axes(&config).unwrap();
     let safety = Safety::new(config.safety);
-    let rates = rates(&axes, config.control.rate_fraction, n);
+    let rates = JointRateLimits::from_axes(&axes, config.control.rate_fraction, n);
     let mut jerk = [1.0; MAX_JOINTS];
     for (jerk, acceleration) in jerk.iter_mut().zip(&rates.acceleration).take(2 * n) {
         *jerk = acceleration * config.control.jerk_per_s;

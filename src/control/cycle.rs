@@ -205,15 +205,7 @@ impl ControlCycle {
     /// start at the measured ones once feedback arrives.
     pub fn new(setup: CycleSetup, start_ns: u64) -> ControlCycle {
         let n = setup.model.tube_count();
-        let mut rates = JointRateLimits {
-            velocity: [1.0; MAX_JOINTS],
-            acceleration: [1.0; MAX_JOINTS],
-            n_tubes: n,
-        };
-        for (j, axis) in setup.axes.iter().enumerate().take(2 * n) {
-            rates.velocity[j] = axis.max_velocity * setup.control.rate_fraction;
-            rates.acceleration[j] = axis.max_acceleration * setup.control.rate_fraction;
-        }
+        let rates = JointRateLimits::from_axes(&setup.axes, setup.control.rate_fraction, n);
         let home = setup.model.home();
         let solution = setup.model.forward(&home, None).ok();
         let mut theta = [0.0; MAX_TUBES];

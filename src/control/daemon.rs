@@ -86,19 +86,6 @@ pub fn home_joints(model: &Model, control: &ControlConfig) -> anyhow::Result<Joi
     Ok(home)
 }
 
-fn rate_limits(axes: &[AxisConfig], control: &ControlConfig, n: usize) -> JointRateLimits {
-    let mut rates = JointRateLimits {
-        velocity: [1.0; MAX_JOINTS],
-        acceleration: [1.0; MAX_JOINTS],
-        n_tubes: n,
-    };
-    for (j, axis) in axes.iter().enumerate().take(2 * n) {
-        rates.velocity[j] = axis.max_velocity * control.rate_fraction;
-        rates.acceleration[j] = axis.max_acceleration * control.rate_fraction;
-    }
-    rates
-}
-
 fn network_config(config: &Config, axes: &[AxisConfig]) -> anyhow::Result<NetworkConfig> {
     let period = config.control.period();
     let mut net = NetworkConfig::from_axes(axes, period)
@@ -126,7 +113,7 @@ impl Daemon {
         let axes = loop_axes(config)?;
         let home = home_joints(&model, &config.control)?;
         let safety = Safety::new(config.safety);
-        let rates = rate_limits(&axes, &config.control, n);
+        let rates = JointRateLimits::from_axes(&axes, config.control.rate_fraction, n);
         let mut jerk = [1.0; MAX_JOINTS];
         for (jerk, acceleration) in jerk.iter_mut().zip(&rates.acceleration).take(2 * n) {
             *jerk = acceleration * config.control.jerk_per_s;

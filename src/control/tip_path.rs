@@ -26,6 +26,23 @@ pub struct JointRateLimits {
     pub n_tubes: usize,
 }
 
+impl JointRateLimits {
+    /// The limits the planner uses: each stage's velocity and acceleration (`axes` in loop
+    /// order) scaled by `fraction` (`[control] rate_fraction`).
+    pub fn from_axes(axes: &[crate::cia402::AxisConfig], fraction: f64, n_tubes: usize) -> Self {
+        let mut rates = JointRateLimits {
+            velocity: [1.0; MAX_JOINTS],
+            acceleration: [1.0; MAX_JOINTS],
+            n_tubes,
+        };
+        for (j, axis) in axes.iter().enumerate().take(2 * n_tubes) {
+            rates.velocity[j] = axis.max_velocity * fraction;
+            rates.acceleration[j] = axis.max_acceleration * fraction;
+        }
+        rates
+    }
+}
+
 /// How the tip moves: speed and acceleration along the path.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TipMotionLimits {
