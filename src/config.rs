@@ -176,6 +176,16 @@ impl Config {
         };
         section(self.bus.validate())?;
         section(self.control.validate(self.tubes.len()))?;
+        if self.control.max_stall_ms >= self.bus.heartbeat_timeout_ms as f64 {
+            // A longer stall is first seen as every drive's heartbeat lost.
+            return Err(invalid(
+                "control.max_stall_ms".into(),
+                format!(
+                    "must be below bus.heartbeat_timeout_ms ({} ms), got {}",
+                    self.bus.heartbeat_timeout_ms, self.control.max_stall_ms
+                ),
+            ));
+        }
         section(self.safety.validate())?;
         validate_axes(&self.axes, self.tubes.len())?;
         if let Err(e) = self.server.validate() {

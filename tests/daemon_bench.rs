@@ -35,6 +35,14 @@ fn bench_loop_prints_timing_drops_and_realtime_grants() {
         .unwrap();
     // 1.5 s of pattern at 500 Hz, plus enable and home.
     assert!(cycles >= 700, "{cycles} cycles:\n{stdout}");
+    let stalls = stdout
+        .lines()
+        .find(|l| l.starts_with("stalls: "))
+        .unwrap_or_else(|| panic!("no stalls line:\n{stdout}"));
+    assert!(
+        stalls == "stalls: none (no period was skipped)" || stalls.contains("worst stall"),
+        "{stalls}"
+    );
     for label in ["wake-up lateness", "cycle compute", "IK per cycle"] {
         let line = stdout
             .lines()

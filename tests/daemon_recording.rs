@@ -96,25 +96,45 @@ fn sigterm_mid_move_shuts_down_cleanly_and_the_recording_has_every_cycle() {
         *last = m.sequence;
     }
 
-    // One state per cycle that ran; cycle numbers rise by one except where a deadline was
-    // missed (the timer skips those cycles, and counts them as overruns).
+    // One state per cycle that ran; cycle numbers rise by one except where the loop skipped
+    // periods, and each state says how many it skipped before it: every jump is explained.
     let states = rec.topic("/cannula/state");
     assert_eq!(states.len() as u64, cycles, "one /cannula/state per cycle");
     let numbers: Vec<u64> = states
         .iter()
         .map(|s| s["cycle"].as_u64().unwrap())
         .collect();
-    // A late first wake-up skips the first numbers too (and counts as an overrun).
-    let gaps =
-        numbers.windows(2).filter(|w| w[1] != w[0] + 1).count() as u64 + u64::from(numbers[0] != 0);
+    let missed: Vec<u64> = states
+        .iter()
+        .map(|s| s["missed_cycles"].as_u64().expect("missed_cycles"))
+        .collect();
     assert!(
         numbers.windows(2).all(|w| w[1] > w[0]),
         "cycle numbers must increase"
     );
-    assert!(
-        gaps <= overruns,
-        "{gaps} gaps in the cycle numbers but only {overruns} overruns"
-    );
+    // A late first wake-up skips the first numbers too.
+    assert_eq!(numbers[0], missed[0], "first cycle");
+    for i in 1..numbers.len() {
+        assert_eq!(
+            numbers[i] - numbers[i - 1] - 1,
+            missed[i],
+            "cycle {} after {}: the jump is not the skipped periods recorded",
+            numbers[i],
+            numbers[i - 1]
+        );
+    }
+    let stalls = missed.iter().filter(|&&m| m > 0).count() as u64;
+    assert_eq!(stalls, overruns, "one overrun per stall");
+    let stall_events = rec
+        .topic("/cannula/events")
+        .iter()
+        .filter(|e| {
+            e["message"]
+                .as_str()
+                .is_some_and(|m| m.starts_with("stall ("))
+        })
+        .count() as u64;
+    assert_eq!(stall_events, stalls, "one stall event per stall");
 
     // A SYNC goes out in every cycle: the k-th SYNC after the loop started lies between the
     // k-th and the (k+1)-th wake-up. The slack covers the two clocks the timestamps come from

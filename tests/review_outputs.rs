@@ -59,6 +59,8 @@ fn json_summary_from_the_command_line() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stdout is JSON");
     assert_eq!(v["timing"]["cycles"], r.truth.states.len() as u64);
     assert_eq!(v["timing"]["missing_cycles"], 3 + DROPPED);
+    assert_eq!(v["timing"]["skipped_cycles"], 3);
+    assert_eq!(v["timing"]["lost_records"], DROPPED);
     assert!(v["timing"]["lateness_us"]["p99_9"].as_f64().unwrap() > 0.0);
     assert_eq!(v["tracking"][0]["axis"], "inner translation");
     assert_eq!(v["ik"]["failures"], 5);

@@ -57,6 +57,13 @@ fn summary_timing_matches_the_cycles_recorded() {
         t.missing_cycles,
         (OVERRUN_SKIP.end - OVERRUN_SKIP.start) + DROPPED
     );
+    // Told apart: the loop's skip from its missed_cycles, the lost records from the rest, and
+    // the latter agree with the recorder's own count of the states it dropped.
+    assert_eq!(t.stalls, 1);
+    assert_eq!(t.skipped_cycles, OVERRUN_SKIP.end - OVERRUN_SKIP.start);
+    assert_eq!((t.lost_records, t.recording_gaps), (DROPPED, 1));
+    assert_eq!(s.health.recorder.unwrap().state_dropped, t.lost_records);
+    assert_eq!(t.unattributed, 0);
 
     let lateness: Vec<f64> = truth
         .states

@@ -1,7 +1,7 @@
 //! `cannula bench loop`: the full daemon (fixed-rate loop, simulated drives on the in-process
 //! bus, recording to a temp dir, operator handle) driven through a realistic pattern for a set
-//! time, then its timing: wake-up lateness, cycle compute, IK, overruns, recorder drops, and
-//! whether SCHED_FIFO and mlockall were granted.
+//! time, then its timing: wake-up lateness, cycle compute, IK, overruns and the worst stall,
+//! recorder drops, and whether SCHED_FIFO and mlockall were granted.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};

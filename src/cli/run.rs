@@ -140,6 +140,18 @@ fn line(name: &str, p: &Percentiles, f: fn(u64) -> String) -> String {
 pub(crate) fn print_report(report: &RunReport) {
     let t = &report.timing;
     println!("cycles: {}, overruns: {}", t.cycles, t.overruns);
+    match t.worst_stall {
+        Some(w) => println!(
+            "stalls: {} wake-ups skipped {} periods in all; worst stall {} ({} periods without \
+             SYNC) before cycle {}",
+            t.overruns,
+            t.skipped_cycles,
+            ms(w.lateness_ns),
+            w.periods,
+            w.cycle
+        ),
+        None => println!("stalls: none (no period was skipped)"),
+    }
     println!(
         "{}",
         line("wake-up lateness", &t.lateness.percentiles(), ms)

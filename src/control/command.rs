@@ -126,6 +126,16 @@ pub enum FaultCause {
     MeasuredShape,
     #[error("{count} deadlines missed in a row")]
     Overruns { count: u32 },
+    #[error(
+        "the loop stalled {ms:.1} ms ({periods} periods without SYNC), over control.max_stall_ms \
+         ({limit_ms} ms)",
+        ms = *.lateness_ns as f64 * 1e-6
+    )]
+    Stall {
+        lateness_ns: u64,
+        periods: u64,
+        limit_ms: f64,
+    },
     #[error("joint {joint} target {value:.4} is outside its stage travel")]
     StageTravel { joint: usize, value: f64 },
     #[error("the drives did not all reach operation enabled in time")]

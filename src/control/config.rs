@@ -75,6 +75,11 @@ pub struct ControlConfig {
     pub jog_timeout_ms: u64,
     /// This many missed deadlines in a row are a fault.
     pub max_consecutive_overruns: u32,
+    /// A wake-up later than this (ms, counted from the deadline it missed) is a fault with a
+    /// quick stop as soon as the loop runs again: the drives have had no SYNC and no new target
+    /// for that long. Below `bus.heartbeat_timeout_ms` and the master-heartbeat timeout the
+    /// drives watch (500 ms), well above scheduling noise without real-time priority.
+    pub max_stall_ms: f64,
     /// Home configuration: tube extensions (mm, innermost first) ...
     pub home_beta_mm: Option<Vec<f64>>,
     /// ... and rotations (rad).
@@ -98,6 +103,7 @@ impl Default for ControlConfig {
             settle_timeout_ms: 1_000,
             jog_timeout_ms: 200,
             max_consecutive_overruns: 10,
+            max_stall_ms: 100.0,
             home_beta_mm: None,
             home_alpha_rad: None,
         }
@@ -122,6 +128,10 @@ impl Default for RecordingConfig {
         }
     }
 }
+
+/// The drives quick-stop themselves when the master's heartbeat is missing this long
+/// (`NetworkConfig`'s master heartbeat consumer time): a stall limit must stay below it.
+const MAX_STALL_CEILING_MS: f64 = 500.0;
 
 fn positive(key: &str, v: f64) -> Result<(), String> {
     if v.is_finite() && v > 0.0 {
@@ -202,6 +212,17 @@ impl ControlConfig {
             return Err(format!(
                 "control.rate_fraction must be in (0, 1], got {}",
                 self.rate_fraction
+            ));
+        }
+        let period_ms = 1e3 / self.rate_hz;
+        if !(self.max_stall_ms.is_finite()
+            && self.max_stall_ms >= period_ms
+            && self.max_stall_ms < MAX_STALL_CEILING_MS)
+        {
+            return Err(format!(
+                "control.max_stall_ms must be at least one period ({period_ms} ms at \
+                 control.rate_hz) and below {MAX_STALL_CEILING_MS} ms, got {}",
+                self.max_stall_ms
             ));
         }
         for (key, v) in [

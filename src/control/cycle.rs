@@ -142,13 +142,30 @@ pub struct CycleSetup {
     pub recorder: Option<LoopRecorder>,
 }
 
+/// One wake-up that skipped periods.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stall {
+    /// The cycle that ran after it.
+    pub cycle: u64,
+    /// From the deadline missed to the wake-up, ns.
+    pub lateness_ns: u64,
+    /// Periods without a cycle (and so without a SYNC).
+    pub periods: u64,
+}
+
 /// Timing of the cycles so far.
 #[derive(Debug, Clone)]
 pub struct CycleTiming {
+    /// Wake-up lateness from the deadline each cycle was due at (stalls counted in full).
     pub lateness: DurationHistogram,
     pub compute: DurationHistogram,
     pub ik: DurationHistogram,
+    /// Wake-ups that skipped periods (stalls).
     pub overruns: u64,
+    /// Periods skipped over all stalls.
+    pub skipped_cycles: u64,
+    /// The longest stall, if any.
+    pub worst_stall: Option<Stall>,
     pub cycles: u64,
 }
 
@@ -249,6 +266,8 @@ impl ControlCycle {
                 compute: DurationHistogram::new(),
                 ik: DurationHistogram::new(),
                 overruns: 0,
+                skipped_cycles: 0,
+                worst_stall: None,
                 cycles: 0,
             },
             cycle: 0,
@@ -294,8 +313,8 @@ impl ControlCycle {
         self.cycle = tick.cycle;
         self.timing.cycles += 1;
         self.timing.lateness.record(tick.lateness_ns);
-        if tick.missed > 0 {
-            self.timing.overruns += 1;
+        if tick.stalled() {
+            self.on_stall(tick, now_ns);
             self.consecutive_overruns += 1;
             if self.consecutive_overruns >= self.control.max_consecutive_overruns {
                 self.enter_fault(
@@ -325,6 +344,43 @@ impl ControlCycle {
         self.timing
             .compute
             .record(super::rt::monotonic_ns().saturating_sub(now_ns));
+    }
+
+    /// A wake-up that skipped periods: counted, recorded with its length and the periods the
+    /// drives went without SYNC, and a fault (quick stop in this cycle's RPDOs) beyond
+    /// `control.max_stall_ms`.
+    fn on_stall(&mut self, tick: &Tick, now_ns: u64) {
+        let stall = Stall {
+            cycle: tick.cycle,
+            lateness_ns: tick.lateness_ns,
+            periods: tick.missed,
+        };
+        self.timing.overruns += 1;
+        self.timing.skipped_cycles += tick.missed;
+        if self
+            .timing
+            .worst_stall
+            .is_none_or(|w| stall.lateness_ns > w.lateness_ns)
+        {
+            self.timing.worst_stall = Some(stall);
+        }
+        let ev = LoopEvent::new(self.wall_ns(now_ns), LogLevel::Warning, "stall")
+            .value_in(tick.lateness_ns as f64 * 1e-6, "ms")
+            .count(tick.missed, "periods without SYNC");
+        if let Some(rec) = self.recorder.as_mut() {
+            rec.push_event(&ev);
+        }
+        let limit_ms = self.control.max_stall_ms;
+        if tick.lateness_ns as f64 > limit_ms * 1e6 {
+            self.enter_fault(
+                FaultCause::Stall {
+                    lateness_ns: tick.lateness_ns,
+                    periods: tick.missed,
+                    limit_ms,
+                },
+                now_ns,
+            );
+        }
     }
 
     fn on_network_error(&mut self, e: &DrivesError, now_ns: u64) {
@@ -1168,6 +1224,7 @@ impl ControlCycle {
         };
         let mut record = StateRecord::EMPTY;
         record.cycle = tick.cycle;
+        record.missed_cycles = tick.missed;
         record.time_ns = now_ns + self.wall_offset_ns;
         record.lateness_ns = tick.lateness_ns as i64;
         record.mode = status.mode.as_str();

@@ -43,14 +43,24 @@ fn sleep_until_ns(deadline_ns: u64) {
 /// What one wake-up of the periodic timer reports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Tick {
-    /// Cycle number, counting from 0; it skips the cycles that were missed.
+    /// Cycle number, counting periods from 0: it jumps over the periods that were skipped, so
+    /// `cycle * period` stays the time since the start.
     pub cycle: u64,
-    /// The deadline this cycle was scheduled for (CLOCK_MONOTONIC ns).
+    /// The deadline the wake-up was due at: the first one missed when periods were skipped
+    /// (CLOCK_MONOTONIC ns).
     pub deadline_ns: u64,
-    /// How late the thread woke after the deadline.
+    /// How late the thread woke after that deadline: a stall that skipped periods counts in
+    /// full, not only its remainder past the last skipped period.
     pub lateness_ns: u64,
-    /// Whole periods skipped because the previous cycle (or the wake-up) ran past them.
+    /// Whole periods skipped before this cycle (each one a period without a SYNC).
     pub missed: u64,
+}
+
+impl Tick {
+    /// Whether this wake-up skipped periods (a stall).
+    pub fn stalled(&self) -> bool {
+        self.missed > 0
+    }
 }
 
 /// A fixed-rate timer on absolute deadlines.
@@ -95,7 +105,8 @@ impl PeriodicTimer {
     }
 
     /// Books a wake-up at `now_ns` against the current deadline and schedules the next one.
-    /// Split from `wait` so the deadline arithmetic is testable without sleeping.
+    /// Split from `wait` so the deadline arithmetic is testable without sleeping, and so a test
+    /// can inject a stall by handing it a late `now_ns`.
     pub fn advance(&mut self, now_ns: u64) -> Tick {
         let deadline_ns = self.next_deadline_ns;
         let lateness_ns = now_ns.saturating_sub(deadline_ns);
@@ -107,12 +118,12 @@ impl PeriodicTimer {
         }
         let tick = Tick {
             cycle: self.cycle + missed,
-            deadline_ns: deadline_ns + missed * self.period_ns,
-            lateness_ns: lateness_ns - missed * self.period_ns,
+            deadline_ns,
+            lateness_ns,
             missed,
         };
         self.cycle = tick.cycle + 1;
-        self.next_deadline_ns = tick.deadline_ns + self.period_ns;
+        self.next_deadline_ns = deadline_ns + (missed + 1) * self.period_ns;
         tick
     }
 }
@@ -260,15 +271,42 @@ mod tests {
     fn a_late_wakeup_skips_missed_cycles_instead_of_bursting() {
         let mut t = PeriodicTimer::starting_at(Duration::from_millis(2), 10 * MS);
         t.advance(10 * MS);
-        // Woke 5.5 ms after the 12 ms deadline: the 14 and 16 ms cycles are gone.
+        // Woke 5.5 ms after the 12 ms deadline: cycles 1 and 2 (12 and 14 ms) never run; this
+        // wake-up runs as cycle 3, the 16 ms slot.
         let late = t.advance(17 * MS + 500_000);
         assert_eq!(late.missed, 2);
         assert_eq!(late.cycle, 3);
-        assert_eq!(late.deadline_ns, 16 * MS);
-        assert_eq!(late.lateness_ns, 1_500_000);
+        assert!(late.stalled());
+        // Lateness counts from the deadline that was missed, all of the stall.
+        assert_eq!(late.deadline_ns, 12 * MS);
+        assert_eq!(late.lateness_ns, 5_500_000);
         assert_eq!(t.overruns(), 1);
         let next = t.advance(18 * MS);
         assert_eq!((next.cycle, next.deadline_ns, next.missed), (4, 18 * MS, 0));
+        assert!(!next.stalled());
+    }
+
+    #[test]
+    fn a_60_ms_stall_reports_60_ms_and_its_periods() {
+        // The incident of issue 9: a 60 ms stall at 500 Hz showed as 1.8 ms of lateness.
+        let mut t = PeriodicTimer::starting_at(Duration::from_millis(2), 10 * MS);
+        t.advance(10 * MS);
+        let late = t.advance(12 * MS + 60 * MS);
+        assert_eq!(late.lateness_ns, 60 * MS);
+        assert_eq!(late.missed, 30);
+        assert_eq!(late.cycle, 31);
+        // Still on the grid: the next deadline is one period after the slot this cycle took.
+        let next = t.advance(74 * MS);
+        assert_eq!((next.cycle, next.lateness_ns, next.missed), (32, 0, 0));
+    }
+
+    #[test]
+    fn a_wakeup_late_by_less_than_a_period_is_not_a_stall() {
+        let mut t = PeriodicTimer::starting_at(Duration::from_millis(2), 10 * MS);
+        let tick = t.advance(10 * MS + 1_999_999);
+        assert_eq!((tick.missed, tick.lateness_ns), (0, 1_999_999));
+        assert!(!tick.stalled());
+        assert_eq!(t.overruns(), 0);
     }
 
     #[test]

@@ -118,6 +118,7 @@ struct IkView {
 #[derive(Serialize)]
 struct StateView<'a> {
     cycle: u64,
+    missed_cycles: u64,
     timestamp: Time,
     lateness_ns: i64,
     mode: &'static str,
@@ -150,6 +151,7 @@ pub fn write_state(out: &mut Vec<u8>, s: &StateRecord) -> serde_json::Result<()>
     let n = s.tubes();
     let view = StateView {
         cycle: s.cycle,
+        missed_cycles: s.missed_cycles,
         timestamp: Time::from_ns(s.time_ns),
         lateness_ns: s.lateness_ns,
         mode: s.mode,
@@ -444,6 +446,7 @@ mod tests {
     fn state_json_has_only_present_entries_and_nan_as_null() {
         let mut s = StateRecord::EMPTY;
         s.cycle = 7;
+        s.missed_cycles = 4;
         s.time_ns = 1_700_000_000_123_456_789;
         s.tube_count = 3;
         s.measured.translation_mm = [1.0, 2.0, 3.0, 99.0, 99.0, 99.0];
@@ -462,6 +465,7 @@ mod tests {
         write_state(&mut out, &s).unwrap();
         let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
         assert_eq!(v["cycle"], 7);
+        assert_eq!(v["missed_cycles"], 4);
         assert_eq!(v["timestamp"]["sec"], 1_700_000_000u64);
         assert_eq!(v["timestamp"]["nsec"], 123_456_789);
         assert_eq!(

@@ -135,6 +135,7 @@ pub fn state() -> Value {
         None,
         json!({
             "cycle": { "type": "integer", "minimum": 0 },
+            "missed_cycles": { "type": "integer", "minimum": 0 },
             "timestamp": time(),
             "lateness_ns": { "type": "integer" },
             "mode": { "type": "string" },

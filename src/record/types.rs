@@ -93,11 +93,15 @@ impl Default for DriveSample {
 /// `null`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StateRecord {
-    /// Cycle number since the loop started (0, 1, 2, ...). Gaps in a recording are drops.
+    /// Cycle number since the loop started, counting periods (0, 1, 2, ...): it jumps by
+    /// `missed_cycles + 1` after a stall. Any other gap in a recording is a lost record.
     pub cycle: u64,
+    /// Periods the loop skipped (no cycle ran, no SYNC was sent) just before this cycle.
+    pub missed_cycles: u64,
     /// Start of the cycle, ns since the Unix epoch (the MCAP `log_time`).
     pub time_ns: u64,
-    /// How late the loop woke up against its absolute deadline, ns (negative: early).
+    /// How late the loop woke up against the absolute deadline it was due at (the first one
+    /// missed after a stall), ns (negative: early).
     pub lateness_ns: i64,
     /// The active mode's name, e.g. `"move_tip"`, `"hold"`, `"fault"`.
     pub mode: &'static str,
@@ -129,6 +133,7 @@ impl StateRecord {
     /// A record with every value zero or identity, to fill in field by field.
     pub const EMPTY: StateRecord = StateRecord {
         cycle: 0,
+        missed_cycles: 0,
         time_ns: 0,
         lateness_ns: 0,
         mode: "idle",
@@ -229,6 +234,12 @@ pub struct LoopEvent {
     pub code: u32,
     /// A value (the error, the limit), NaN when none.
     pub value: f64,
+    /// The unit of `value` (`"ms"`), empty when it has none.
+    pub unit: &'static str,
+    /// A count and what it counts (`30`, `"periods without SYNC"`); shown when `count_of` is
+    /// not empty.
+    pub count: u64,
+    pub count_of: &'static str,
     /// Where in the source it was raised.
     pub file: &'static str,
     pub line: u32,
@@ -246,6 +257,9 @@ impl LoopEvent {
             node: None,
             code: 0,
             value: f64::NAN,
+            unit: "",
+            count: 0,
+            count_of: "",
             file: at.file(),
             line: at.line(),
         }
@@ -266,6 +280,24 @@ impl LoopEvent {
         LoopEvent { value, ..self }
     }
 
+    /// A value with its unit, shown as `60.2 ms`.
+    pub fn value_in(self, value: f64, unit: &'static str) -> Self {
+        LoopEvent {
+            value,
+            unit,
+            ..self
+        }
+    }
+
+    /// A count of something, shown as `30 periods without SYNC`.
+    pub fn count(self, count: u64, count_of: &'static str) -> Self {
+        LoopEvent {
+            count,
+            count_of,
+            ..self
+        }
+    }
+
     /// Appends the event's text: `what (node N, code 0xCCCC, value V)`.
     pub fn describe(&self, out: &mut String) {
         use std::fmt::Write;
@@ -280,7 +312,15 @@ impl LoopEvent {
             sep = ", ";
         }
         if self.value.is_finite() {
-            let _ = write!(out, "{sep}value {}", self.value);
+            if self.unit.is_empty() {
+                let _ = write!(out, "{sep}value {}", self.value);
+            } else {
+                let _ = write!(out, "{sep}{} {}", self.value, self.unit);
+            }
+            sep = ", ";
+        }
+        if !self.count_of.is_empty() {
+            let _ = write!(out, "{sep}{} {}", self.count, self.count_of);
             sep = ", ";
         }
         if sep == ", " {
@@ -310,5 +350,11 @@ mod tests {
         e.describe(&mut s);
         assert_eq!(s, "following error (value 2.5)");
         assert!(e.file.ends_with("types.rs") && e.line > 0);
+        s.clear();
+        LoopEvent::new(0, LogLevel::Warning, "stall")
+            .value_in(60.25, "ms")
+            .count(30, "periods without SYNC")
+            .describe(&mut s);
+        assert_eq!(s, "stall (60.25 ms, 30 periods without SYNC)");
     }
 }

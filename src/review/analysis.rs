@@ -304,6 +304,11 @@ pub struct Analyzer {
     last: Option<(u64, u64)>,
     cycle_jumps: u64,
     missing_cycles: u64,
+    stalls: u64,
+    skipped_cycles: u64,
+    lost_records: u64,
+    recording_gaps: u64,
+    unattributed: u64,
     lateness_us: Vec<f64>,
     tubes: usize,
     axes: [ErrorStats; 2 * MAX_TUBES],
@@ -344,6 +349,11 @@ impl Analyzer {
             last: None,
             cycle_jumps: 0,
             missing_cycles: 0,
+            stalls: 0,
+            skipped_cycles: 0,
+            lost_records: 0,
+            recording_gaps: 0,
+            unattributed: 0,
             lateness_us: Vec::new(),
             tubes: 0,
             axes: [ErrorStats::default(); 2 * MAX_TUBES],
@@ -424,10 +434,27 @@ impl Analyzer {
         if self.first.is_none() {
             self.first = Some((s.cycle, t));
         }
+        if s.missed_cycles.is_some_and(|m| m > 0) {
+            self.stalls += 1;
+        }
         if let Some((prev, _)) = self.last {
             if s.cycle > prev + 1 {
+                let missing = s.cycle - prev - 1;
                 self.cycle_jumps += 1;
-                self.missing_cycles += s.cycle - prev - 1;
+                self.missing_cycles += missing;
+                // The loop says how many periods it skipped just before this cycle; the rest
+                // of the jump are cycles that ran but whose records are not in the file.
+                match s.missed_cycles {
+                    Some(skipped) => {
+                        let skipped = skipped.min(missing);
+                        self.skipped_cycles += skipped;
+                        if missing > skipped {
+                            self.lost_records += missing - skipped;
+                            self.recording_gaps += 1;
+                        }
+                    }
+                    None => self.unattributed += missing,
+                }
             }
         }
         self.last = Some((s.cycle, t));
@@ -659,6 +686,11 @@ impl Analyzer {
             lateness_us,
             cycle_jumps: self.cycle_jumps,
             missing_cycles: self.missing_cycles,
+            stalls: self.stalls,
+            skipped_cycles: self.skipped_cycles,
+            lost_records: self.lost_records,
+            recording_gaps: self.recording_gaps,
+            unattributed: self.unattributed,
             late_by_more_than_a_period: late_over_period,
         };
         let at_s = |t: Option<u64>| t.map(|t| rel_s(t, origin));

@@ -161,12 +161,28 @@ pub fn page(s: &Summary, svgs: &[(&'static str, String)]) -> String {
             l.p50, l.p99, l.p99_9, l.max
         ),
     );
-    let overrun_class = if t.cycle_jumps > 0 { "bad" } else { "ok" };
+    let stall_class = if t.stalls > 0 { "bad" } else { "ok" };
+    let lost_class = if t.lost_records + t.unattributed > 0 {
+        "bad"
+    } else {
+        "ok"
+    };
     kv(
         "overruns",
         format!(
-            "<span class=\"{overrun_class}\">{} cycle jumps, {} cycles missing</span>; {} cycles more than a period late",
-            t.cycle_jumps, t.missing_cycles, t.late_by_more_than_a_period
+            "<span class=\"{stall_class}\">{} cycles skipped by the loop in {} stalls</span>; \
+             <span class=\"{lost_class}\">{} records lost from the recording in {} gaps{}</span>; \
+             {} cycles more than a period late",
+            t.skipped_cycles,
+            t.stalls,
+            t.lost_records,
+            t.recording_gaps,
+            if t.unattributed > 0 {
+                format!(", {} missing cycles of unknown cause", t.unattributed)
+            } else {
+                String::new()
+            },
+            t.late_by_more_than_a_period
         ),
     );
     h.push_str("</table><table class=\"kv\">");

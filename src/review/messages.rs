@@ -248,6 +248,10 @@ impl<'de> Deserialize<'de> for ShortStr {
 #[serde(bound(deserialize = "D: Deserialize<'de> + Default"))]
 pub struct State<'a, D = Fixed<Drive, MAX_DRIVES>> {
     pub cycle: u64,
+    /// Periods the loop skipped before this cycle; `None` in recordings made before the
+    /// field existed (a jump there cannot be told from lost records).
+    #[serde(default)]
+    pub missed_cycles: Option<u64>,
     #[serde(default)]
     pub timestamp: Time,
     #[serde(default)]

@@ -81,11 +81,22 @@ pub struct Timing {
     /// Cycles recorded per second of run.
     pub achieved_rate_hz: Option<f64>,
     pub lateness_us: LatenessUs,
-    /// Places where the cycle number jumped (each an overrun, or a state record the recorder
-    /// dropped: see `health.recorder.state_dropped`).
+    /// Places where the cycle number jumped (a stall of the loop, or state records missing
+    /// from the recording).
     pub cycle_jumps: u64,
-    /// Cycle numbers missing in those jumps.
+    /// Cycle numbers missing in those jumps: `skipped_cycles + lost_records + unattributed`.
     pub missing_cycles: u64,
+    /// Wake-ups of the loop that skipped periods (state records with `missed_cycles` > 0).
+    pub stalls: u64,
+    /// Periods the loop skipped (no cycle ran, no SYNC went out), from `missed_cycles`.
+    pub skipped_cycles: u64,
+    /// Cycles that ran but whose state record is not in the recording.
+    pub lost_records: u64,
+    /// Places where state records are missing (`lost_records` in how many gaps).
+    pub recording_gaps: u64,
+    /// Missing cycle numbers after records without `missed_cycles` (older recordings): the
+    /// cause is unknown.
+    pub unattributed: u64,
     /// Cycles that woke more than one period late.
     pub late_by_more_than_a_period: u64,
 }
@@ -329,14 +340,14 @@ impl fmt::Display for Summary {
         )?;
         write!(
             f,
-            "  overruns: {} cycle jumps, {} cycles missing",
-            t.cycle_jumps, t.missing_cycles
+            "  skipped by the loop: {} cycles in {} stalls; lost from the recording: {} records in {} gaps",
+            t.skipped_cycles, t.stalls, t.lost_records, t.recording_gaps
         )?;
-        let dropped = self.health.recorder.map_or(0, |r| r.state_dropped);
-        if dropped > 0 && t.missing_cycles > 0 {
+        if t.unattributed > 0 {
             write!(
                 f,
-                " (the recorder dropped {dropped} state records of the run: up to that many are not overruns)"
+                " ({} cycle numbers missing after records without missed_cycles: cause unknown)",
+                t.unattributed
             )?;
         }
         writeln!(

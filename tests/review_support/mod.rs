@@ -308,7 +308,10 @@ pub fn record_run(dir: &Path, spec: &Spec) -> Truth {
             40_000 + (rng.next() * 80_000.0) as i64
         };
         if cycle == OVERRUN_SKIP.end {
-            s.lateness_ns = 300_000;
+            // The loop's own account of the overrun: the periods it skipped, and the lateness
+            // from the deadline it missed (three periods and a bit).
+            s.missed_cycles = OVERRUN_SKIP.end - OVERRUN_SKIP.start;
+            s.lateness_ns = (s.missed_cycles * PERIOD_NS) as i64 + 300_000;
         }
         s.mode = mode;
         s.tube_count = TUBES as u8;
