@@ -581,6 +581,42 @@ extension_max_mm = 0.0
     }
 
     #[test]
+    fn the_stall_limit_is_validated_with_its_key_and_range() {
+        let with = |v: &str| format!("{TWO}\n[control]\nmax_stall_ms = {v}\n");
+        let (c, _) = Config::from_toml_str(TWO).unwrap();
+        assert_eq!(c.control.max_stall_ms, 100.0);
+        let (c, _) = Config::from_toml_str(&with("2.0")).unwrap();
+        assert_eq!(
+            c.control.max_stall_ms, 2.0,
+            "one period at 500 Hz is allowed"
+        );
+        for bad in [
+            "nan", "inf", "-inf", "1e308", "1e-300", "0.0", "-5.0", "1.9", "500.0",
+        ] {
+            let msg = Config::from_toml_str(&with(bad)).unwrap_err().to_string();
+            assert!(
+                msg.contains("control.max_stall_ms") && msg.contains("one period"),
+                "{bad}: {msg}"
+            );
+        }
+        // Below the 500 ms ceiling but not below the master's watch of the drives' heartbeats.
+        let msg = Config::from_toml_str(&with("300.0"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("control.max_stall_ms") && msg.contains("bus.heartbeat_timeout_ms"),
+            "{msg}"
+        );
+        let text =
+            format!("{TWO}\n[bus]\nheartbeat_timeout_ms = 400\n[control]\nmax_stall_ms = 300.0\n");
+        assert!(Config::from_toml_str(&text).is_ok());
+        let msg = Config::from_toml_str("[control]\nmax_stall_ms = \"fast\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("max_stall_ms"), "{msg}");
+    }
+
+    #[test]
     fn unit_less_key_gets_a_hint() {
         let text = TWO.replacen("outer_diameter_mm = 2.39", "outer_diameter = 2.39", 1);
         let e = Config::from_toml_str(&text).unwrap_err();

@@ -10,7 +10,9 @@ that candump log within --tolerance (the first and last cycles may fall outside 
 
 The daemon's loop skips the periods it missed rather than bursting (src/control/rt.rs), so under
 load its `cycle` numbers jump; --skipped-cycles-ok accepts such jumps (counting them) while
-still requiring every executed cycle's state, in order. With --since-first-state, only SYNCs at
+still requiring every executed cycle's state, in order: each state says how many periods the
+loop skipped before it (`missed_cycles`), and a jump that is not exactly that is a lost record.
+Recordings without the field accept any forward jump. With --since-first-state, only SYNCs at
 or after the first state message's log time count (the daemon's bring-up sends SYNCs before its
 loop starts; the guest's candump and the daemon share one clock).
 
@@ -106,10 +108,17 @@ def read_state(
                     problems.append(f"{topic}: message {message.sequence} is not JSON: {e}")
                     continue
                 cycle = body.get("cycle") if isinstance(body, dict) else None
+                missed = body.get("missed_cycles") if isinstance(body, dict) else None
                 if isinstance(cycle, int):
                     if last_cycle is not None and cycle != last_cycle + 1:
-                        if skips_ok and cycle > last_cycle + 1:
-                            skipped += cycle - last_cycle - 1
+                        jump = cycle - last_cycle - 1
+                        if skips_ok and jump > 0 and missed in (None, jump):
+                            skipped += jump
+                        elif skips_ok and jump > 0:
+                            problems.append(
+                                f"{topic}: cycle {cycle} after {last_cycle} but the loop "
+                                f"skipped {missed}: {jump - missed} states lost"
+                            )
                         else:
                             problems.append(f"{topic}: cycle {cycle} after {last_cycle}")
                     last_cycle = cycle

@@ -171,7 +171,8 @@ class CandumpCheck(unittest.TestCase):
 
 @unittest.skipIf(Writer is None, "PyPI mcap is not installed")
 class McapStateCheck(unittest.TestCase):
-    def write(self, cycles, finish=True, topic="/cannula/state", sequence=None, time=None):
+    def write(self, cycles, finish=True, topic="/cannula/state", sequence=None, time=None,
+              missed=None):
         fd, path = tempfile.mkstemp(suffix=".mcap")
         self.addCleanup(os.unlink, path)
         with os.fdopen(fd, "wb") as f:
@@ -182,7 +183,10 @@ class McapStateCheck(unittest.TestCase):
             for i, c in enumerate(cycles):
                 seq = sequence(i) if sequence else i
                 t = time(i) if time else 1_000_000_000 + 2_000_000 * i
-                w.add_message(channel, t, json.dumps({"cycle": c}).encode(), t, sequence=seq)
+                body = {"cycle": c}
+                if missed is not None:
+                    body["missed_cycles"] = missed(i)
+                w.add_message(channel, t, json.dumps(body).encode(), t, sequence=seq)
             if finish:
                 w.finish()
         return path
@@ -219,6 +223,15 @@ class McapStateCheck(unittest.TestCase):
         self.assertEqual(self.check(skipped, "--skipped-cycles-ok")[0], 0)
         backwards = self.write([0, 1, 2, 1, 3])
         self.assertIn("cycle 1 after 2", self.check(backwards, "--skipped-cycles-ok")[1])
+
+    def test_a_jump_must_be_the_periods_the_loop_says_it_skipped(self):
+        cycles = [0, 1, 2, 5, 6]
+        told = self.write(cycles, missed=lambda i: 2 if i == 3 else 0)
+        self.assertEqual(self.check(told, "--skipped-cycles-ok")[0], 0)
+        # One period skipped, one state lost: the jump of two is not all the loop's doing.
+        lost = self.write(cycles, missed=lambda i: 1 if i == 3 else 0)
+        self.assertIn("cycle 5 after 2 but the loop skipped 1: 1 states lost",
+                      self.check(lost, "--skipped-cycles-ok")[1])
 
     def test_syncs_before_the_first_state_are_left_out_when_asked(self):
         # States from t = 1 s (write()'s first log time); 5 bring-up SYNCs before, 10 after.

@@ -6,8 +6,8 @@ Usage: check_mcap.py FILE.mcap [--expect-states N] [--partial]
 Checks that the file is indexed (or, with --partial, readable linearly), that every channel
 carries JSON with a JSON Schema, that Foxglove topics use Foxglove's schema names, that every
 message validates against the schema embedded in the file, that per-channel sequence numbers
-run 1, 2, 3, ... and that state cycles increase (contiguously when the recorder reports no
-drops), and that the metadata hold the program version and the configuration text.
+run 1, 2, 3, ... and that state cycles increase, each jump at least the `missed_cycles` the loop
+recorded (periods it skipped), and exactly that when the recorder reports no drops, and that the metadata hold the program version and the configuration text.
 Exits 1 with the list of problems, 0 with a per-topic summary.
 """
 
@@ -66,7 +66,7 @@ def read_messages(reader, args, problems, validators, counts, last_seq, cycles, 
             problems.append(f"{topic}: sequence {message.sequence} after {prev}")
         last_seq[channel.id] = message.sequence
         if topic == "/cannula/state":
-            cycles.append(value.get("cycle"))
+            cycles.append((value.get("cycle"), value.get("missed_cycles")))
         if topic == "/cannula/recorder":
             stats.append(value)
 
@@ -107,11 +107,22 @@ def main() -> int:
             if "text" not in metadata.get("cannula.config", {}):
                 problems.append("metadata 'cannula.config' lacks the configuration text")
 
-    if any(b <= a for a, b in zip(cycles, cycles[1:])):
+    if any(b <= a for (a, _), (b, _) in zip(cycles, cycles[1:])):
         problems.append("state cycles do not increase")
-    if last_stats is not None and last_stats.get("state_dropped") == 0 and cycles:
-        if cycles != list(range(cycles[0], cycles[0] + len(cycles))):
-            problems.append("no drops reported but state cycles have gaps")
+    no_drops = last_stats is not None and last_stats.get("state_dropped") == 0
+    for (a, _), (b, missed) in zip(cycles, cycles[1:]):
+        if not isinstance(missed, int):
+            problems.append(f"state cycle {b} has no missed_cycles")
+            break
+        jump = b - a - 1
+        if jump < missed:
+            problems.append(f"state cycle {b} after {a}: {missed} missed cycles recorded")
+            break
+        if no_drops and jump != missed:
+            problems.append(
+                f"no drops reported but state cycle {b} follows {a} with {missed} missed cycles"
+            )
+            break
     if args.expect_states is not None and counts["/cannula/state"] != args.expect_states:
         problems.append(f"{counts['/cannula/state']} states, expected {args.expect_states}")
 
