@@ -5,6 +5,7 @@ use std::time::{Duration, Instant};
 
 use cannula::can::Frame;
 use cannula::canopen::nmt::NmtState;
+use cannula::canopen::pdo::{MappingEntry, PdoMapping};
 use cannula::cia402::{AxisConfig, State};
 use cannula::sim::{NodeConfig, SimNode};
 
@@ -227,6 +228,16 @@ fn tpdo_remapping_is_honoured() {
     assert_eq!(tpdo.len(), 1);
     // Switch on disabled (0x40 | remote 0x200), mode 8, velocity 0.
     assert_eq!(tpdo[0].data(), &[0x40, 0x02, 0x08, 0, 0, 0, 0]);
+    // The master's decoder reads it with the same mapping.
+    let mapping = PdoMapping::new(&[
+        MappingEntry(0x6041_0010),
+        MappingEntry(0x6061_0008),
+        MappingEntry(0x606C_0020),
+    ])
+    .unwrap();
+    let mut values = [0u64; 8];
+    assert_eq!(mapping.decode(tpdo[0], &mut values), Ok(3));
+    assert_eq!(values[..3], [0x0240, 8, 0]);
 
     // A mapping longer than 64 bits is refused when it is activated.
     b.write_ok(0x1801, 1, 0x8000_0281, 4);
@@ -259,6 +270,9 @@ fn rpdo_remapping_is_honoured() {
         out.contains(&f(0x081, &[0x10, 0x82, 0x11, 0, 0, 0, 0, 0])),
         "{out:?}"
     );
+    // A longer one is applied from its mapped bytes; the rest are ignored.
+    b.send(f(0x301, &[0x07, 0x00, 0x08, 0xFF, 0xFF]));
+    assert_eq!(b.node.state(), State::SwitchedOn);
 }
 
 #[test]

@@ -8,10 +8,12 @@
 //! - [`sdo`]: SDO abort codes, the SDO client and the SDO server over an [`sdo::ObjectDictionary`].
 //! - [`pdo`]: PDO mapping, the configuration sequence, allocation-free encode/decode.
 //! - [`busload`]: the bus budget of a cyclic configuration, refused above a ceiling.
+//! - [`objects`]: the CiA 301/402 object indices, named once for the master and the simulator.
 
 pub mod busload;
 pub mod emcy;
 pub mod nmt;
+pub mod objects;
 pub mod pdo;
 pub mod sdo;
 pub mod sync;

@@ -6,7 +6,7 @@
 //! position 0x607A (32), TPDO1 = statusword 0x6041 (16) + actual position 0x6064 (32).
 
 use super::sdo::SdoWrite;
-use super::{cob, frame, NodeId};
+use super::{cob, frame, objects, NodeId};
 use crate::can::Frame;
 
 /// COB-ID bit 31: the PDO does not exist / is disabled.
@@ -221,8 +221,8 @@ pub fn default_cob_id(direction: PdoDirection, number: u16, node: NodeId) -> Res
 pub fn communication_index(direction: PdoDirection, number: u16) -> Result<u16, PdoError> {
     check_number(number)?;
     Ok(match direction {
-        PdoDirection::Rpdo => 0x1400,
-        PdoDirection::Tpdo => 0x1800,
+        PdoDirection::Rpdo => objects::RPDO_COMM,
+        PdoDirection::Tpdo => objects::TPDO_COMM,
     } + (number - 1))
 }
 
@@ -230,8 +230,8 @@ pub fn communication_index(direction: PdoDirection, number: u16) -> Result<u16, 
 pub fn mapping_index(direction: PdoDirection, number: u16) -> Result<u16, PdoError> {
     check_number(number)?;
     Ok(match direction {
-        PdoDirection::Rpdo => 0x1600,
-        PdoDirection::Tpdo => 0x1A00,
+        PdoDirection::Rpdo => objects::RPDO_MAP,
+        PdoDirection::Tpdo => objects::TPDO_MAP,
     } + (number - 1))
 }
 
@@ -252,7 +252,7 @@ pub fn disable_write(
     let cob_id = default_cob_id(direction, number, node)?;
     Ok(SdoWrite::u32(
         communication_index(direction, number)?,
-        1,
+        objects::pdo_comm::COB_ID,
         COB_ID_INVALID | cob_id as u32,
     ))
 }
@@ -296,14 +296,19 @@ impl PdoConfig {
         let cob_id = (self.cob_id & 0x7FF) as u32;
         let entries = self.mapping.entries();
         let mut writes = Vec::with_capacity(entries.len() + 5);
-        writes.push(SdoWrite::u32(comm, 1, COB_ID_INVALID | cob_id));
+        use objects::pdo_comm::{COB_ID, TRANSMISSION_TYPE};
+        writes.push(SdoWrite::u32(comm, COB_ID, COB_ID_INVALID | cob_id));
         writes.push(SdoWrite::u8(map, 0, 0));
         for (i, e) in entries.iter().enumerate() {
             writes.push(SdoWrite::u32(map, i as u8 + 1, e.0));
         }
         writes.push(SdoWrite::u8(map, 0, entries.len() as u8));
-        writes.push(SdoWrite::u8(comm, 2, self.transmission_type));
-        writes.push(SdoWrite::u32(comm, 1, cob_id));
+        writes.push(SdoWrite::u8(
+            comm,
+            TRANSMISSION_TYPE,
+            self.transmission_type,
+        ));
+        writes.push(SdoWrite::u32(comm, COB_ID, cob_id));
         Ok(writes)
     }
 }
@@ -311,11 +316,12 @@ impl PdoConfig {
 /// Mapping entries of the standard CSP PDOs.
 pub mod csp {
     use super::MappingEntry;
+    use crate::canopen::objects;
 
-    pub const CONTROLWORD: MappingEntry = MappingEntry::new(0x6040, 0, 16);
-    pub const TARGET_POSITION: MappingEntry = MappingEntry::new(0x607A, 0, 32);
-    pub const STATUSWORD: MappingEntry = MappingEntry::new(0x6041, 0, 16);
-    pub const ACTUAL_POSITION: MappingEntry = MappingEntry::new(0x6064, 0, 32);
+    pub const CONTROLWORD: MappingEntry = MappingEntry::new(objects::CONTROLWORD, 0, 16);
+    pub const TARGET_POSITION: MappingEntry = MappingEntry::new(objects::TARGET_POSITION, 0, 32);
+    pub const STATUSWORD: MappingEntry = MappingEntry::new(objects::STATUSWORD, 0, 16);
+    pub const ACTUAL_POSITION: MappingEntry = MappingEntry::new(objects::POSITION_ACTUAL, 0, 32);
 }
 
 /// RPDO1 of the CSP mapping: controlword + target position, 6 bytes, every SYNC.

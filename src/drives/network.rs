@@ -22,6 +22,7 @@ use crate::canopen::nmt::{
     consumer_heartbeat_entry, HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer, NmtCommand,
     NmtRequest, NmtState,
 };
+use crate::canopen::objects;
 use crate::canopen::pdo::{csp_rpdo1, csp_tpdo1, CspCommand, CspFeedback};
 use crate::canopen::sdo::{SdoClient, SdoError, SdoOutcome, SdoWrite};
 use crate::canopen::sync::SyncProducer;
@@ -824,13 +825,13 @@ impl DriveNetwork {
     /// The SDO writes that configure one drive, in order.
     pub fn configuration_writes(&self, node: NodeId) -> Vec<SdoWrite> {
         let mut writes = vec![SdoWrite::u16(
-            0x1017,
+            objects::PRODUCER_HEARTBEAT,
             0,
             self.config.drive_heartbeat.as_millis() as u16,
         )];
         if let Some(master) = &self.config.master_heartbeat {
             writes.push(SdoWrite::u32(
-                0x1016,
+                objects::CONSUMER_HEARTBEAT,
                 1,
                 consumer_heartbeat_entry(master.node, master.drive_timeout.as_millis() as u16),
             ));
@@ -839,13 +840,17 @@ impl DriveNetwork {
         writes.extend(csp_rpdo1(node).configuration_writes().unwrap_or_default());
         writes.extend(csp_tpdo1(node).configuration_writes().unwrap_or_default());
         writes.push(SdoWrite::u8(
-            0x6060,
+            objects::MODES_OF_OPERATION,
             0,
             ModeOfOperation::CyclicSyncPosition.code() as u8,
         ));
         let (value, exponent) = interpolation_period(self.config.cycle);
-        writes.push(SdoWrite::u8(0x60C2, 1, value));
-        writes.push(SdoWrite::u8(0x60C2, 2, exponent as u8));
+        writes.push(SdoWrite::u8(objects::INTERPOLATION_TIME_PERIOD, 1, value));
+        writes.push(SdoWrite::u8(
+            objects::INTERPOLATION_TIME_PERIOD,
+            2,
+            exponent as u8,
+        ));
         writes
     }
 
@@ -878,7 +883,9 @@ impl DriveNetwork {
                 self.config.transition_timeout,
             );
             loop {
-                let displayed = self.sdo_read_u32(node.get(), 0x6061, 0)? as u8 as i8;
+                let displayed =
+                    self.sdo_read_u32(node.get(), objects::MODES_OF_OPERATION_DISPLAY, 0)? as u8
+                        as i8;
                 match watch.check(displayed, Instant::now()) {
                     Ok(true) => break,
                     Ok(false) => std::thread::sleep(Duration::from_millis(2)),
@@ -895,8 +902,8 @@ impl DriveNetwork {
             // from now, so a drive that never sends one is still caught.
             self.heartbeat
                 .watch_from(node, self.config.heartbeat_timeout, Instant::now());
-            let statusword = self.sdo_read_u32(node.get(), 0x6041, 0)? as u16;
-            let actual = self.sdo_read_u32(node.get(), 0x6064, 0)? as i32;
+            let statusword = self.sdo_read_u32(node.get(), objects::STATUSWORD, 0)? as u16;
+            let actual = self.sdo_read_u32(node.get(), objects::POSITION_ACTUAL, 0)? as i32;
             let d = &mut self.drives[slot];
             d.statusword = Some(statusword);
             d.fresh = true;

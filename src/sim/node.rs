@@ -36,50 +36,19 @@ use super::od::{Access, DataType, Mappable, ObjectDictionary, OdError};
 use crate::can::Frame;
 use crate::canopen::emcy::{self, Emcy};
 use crate::canopen::nmt::{self, HeartbeatProducer, NmtCommand, NmtRequest, NmtState};
+use crate::canopen::pdo::{self, MappingEntry, PdoMapping};
 use crate::canopen::sdo::{self, AbortCode, SdoServer};
 use crate::canopen::{cob, NodeId};
 use crate::cia402::mode::{HomingKind, HomingMethod, ModeOfOperation};
 use crate::cia402::state::{Controlword, State, Statusword};
 use crate::cia402::DeviceStateMachine;
 
-/// Object indices the node reacts to.
-mod obj {
-    pub const DEVICE_TYPE: u16 = 0x1000;
-    pub const ERROR_REGISTER: u16 = 0x1001;
-    pub const DEVICE_NAME: u16 = 0x1008;
-    pub const CONSUMER_HEARTBEAT: u16 = 0x1016;
-    pub const PRODUCER_HEARTBEAT: u16 = 0x1017;
-    pub const IDENTITY: u16 = 0x1018;
-    pub const RPDO_COMM: u16 = 0x1400;
-    pub const RPDO_MAP: u16 = 0x1600;
-    pub const TPDO_COMM: u16 = 0x1800;
-    pub const TPDO_MAP: u16 = 0x1A00;
-    pub const ERROR_CODE: u16 = 0x603F;
-    pub const CONTROLWORD: u16 = 0x6040;
-    pub const STATUSWORD: u16 = 0x6041;
-    pub const MODE: u16 = 0x6060;
-    pub const MODE_DISPLAY: u16 = 0x6061;
-    pub const POSITION_ACTUAL: u16 = 0x6064;
-    pub const FOLLOWING_ERROR_WINDOW: u16 = 0x6065;
-    pub const FOLLOWING_ERROR_TIMEOUT: u16 = 0x6066;
-    pub const VELOCITY_ACTUAL: u16 = 0x606C;
-    pub const TORQUE_ACTUAL: u16 = 0x6077;
-    pub const TARGET_POSITION: u16 = 0x607A;
-    pub const HOME_OFFSET: u16 = 0x607C;
-    pub const SOFTWARE_LIMITS: u16 = 0x607D;
-    pub const PROFILE_VELOCITY: u16 = 0x6081;
-    pub const PROFILE_ACCELERATION: u16 = 0x6083;
-    pub const HOMING_METHOD: u16 = 0x6098;
-    pub const HOMING_SPEEDS: u16 = 0x6099;
-    pub const INTERPOLATION_PERIOD: u16 = 0x60C2;
-    pub const FOLLOWING_ERROR_ACTUAL: u16 = 0x60F4;
-    pub const SUPPORTED_MODES: u16 = 0x6502;
-}
+/// Object indices the node reacts to: the table the master uses too.
+use crate::canopen::objects as obj;
+use crate::canopen::objects::pdo_comm;
 
 /// PDO channels per direction.
 const PDOS: usize = 4;
-/// Invalid bit of a PDO COB-ID.
-const COB_INVALID: u32 = 1 << 31;
 /// Heartbeat consumer entries (0x1016:1-4).
 const CONSUMERS: usize = 4;
 /// Event-driven TPDOs are not sent more often than this, whatever the inhibit time.
@@ -349,7 +318,7 @@ fn build_od(cfg: &NodeConfig) -> ObjectDictionary {
     od.insert(obj::IDENTITY, 3, U32, Ro, No, 1);
     od.insert(obj::IDENTITY, 4, U32, Ro, No, i64::from(id));
     for n in 0..PDOS as u16 {
-        let valid = if n == 0 { 0 } else { COB_INVALID };
+        let valid = if n == 0 { 0 } else { pdo::COB_ID_INVALID };
         let rpdo = u32::from(cob::RPDO1 + 0x100 * n) + id;
         let tpdo = u32::from(cob::TPDO1 + 0x100 * n) + id;
         od.insert(obj::RPDO_COMM + n, 0, U8, Ro, No, 2);
@@ -368,18 +337,28 @@ fn build_od(cfg: &NodeConfig) -> ObjectDictionary {
         }
     }
     // Default mapping: RPDO1 controlword + target position, TPDO1 statusword + actual position.
-    let _ = od.set(obj::RPDO_MAP, 1, 0x6040_0010);
-    let _ = od.set(obj::RPDO_MAP, 2, 0x607A_0020);
-    let _ = od.set(obj::RPDO_MAP, 0, 2);
-    let _ = od.set(obj::TPDO_MAP, 1, 0x6041_0010);
-    let _ = od.set(obj::TPDO_MAP, 2, 0x6064_0020);
-    let _ = od.set(obj::TPDO_MAP, 0, 2);
+    let csp_entries = [
+        (
+            obj::RPDO_MAP,
+            [pdo::csp::CONTROLWORD, pdo::csp::TARGET_POSITION],
+        ),
+        (
+            obj::TPDO_MAP,
+            [pdo::csp::STATUSWORD, pdo::csp::ACTUAL_POSITION],
+        ),
+    ];
+    for (map, entries) in csp_entries {
+        for (sub, e) in (1..).zip(entries) {
+            let _ = od.set(map, sub, i64::from(e.0));
+        }
+        let _ = od.set(map, 0, entries.len() as i64);
+    }
 
     od.insert(obj::ERROR_CODE, 0, U16, Ro, Tx, 0);
     od.insert(obj::CONTROLWORD, 0, U16, Rw, Rx, 0);
     od.insert(obj::STATUSWORD, 0, U16, Ro, Tx, 0);
-    od.insert(obj::MODE, 0, I8, Rw, Rx, 0);
-    od.insert(obj::MODE_DISPLAY, 0, I8, Ro, Tx, 0);
+    od.insert(obj::MODES_OF_OPERATION, 0, I8, Rw, Rx, 0);
+    od.insert(obj::MODES_OF_OPERATION_DISPLAY, 0, I8, Ro, Tx, 0);
     od.insert(obj::POSITION_ACTUAL, 0, I32, Ro, Tx, 0);
     od.insert(
         obj::FOLLOWING_ERROR_WINDOW,
@@ -401,9 +380,23 @@ fn build_od(cfg: &NodeConfig) -> ObjectDictionary {
     od.insert(obj::TORQUE_ACTUAL, 0, I16, Ro, Tx, 0);
     od.insert(obj::TARGET_POSITION, 0, I32, Rw, Rx, 0);
     od.insert(obj::HOME_OFFSET, 0, I32, Rw, No, 0);
-    od.insert(obj::SOFTWARE_LIMITS, 0, U8, Ro, No, 2);
-    od.insert(obj::SOFTWARE_LIMITS, 1, I32, Rw, No, i64::from(min));
-    od.insert(obj::SOFTWARE_LIMITS, 2, I32, Rw, No, i64::from(max));
+    od.insert(obj::SOFTWARE_POSITION_LIMITS, 0, U8, Ro, No, 2);
+    od.insert(
+        obj::SOFTWARE_POSITION_LIMITS,
+        1,
+        I32,
+        Rw,
+        No,
+        i64::from(min),
+    );
+    od.insert(
+        obj::SOFTWARE_POSITION_LIMITS,
+        2,
+        I32,
+        Rw,
+        No,
+        i64::from(max),
+    );
     od.insert(obj::PROFILE_VELOCITY, 0, U32, Rw, Rx, (vmax / 2.0) as i64);
     od.insert(
         obj::PROFILE_ACCELERATION,
@@ -424,12 +417,12 @@ fn build_od(cfg: &NodeConfig) -> ObjectDictionary {
     od.insert(obj::HOMING_SPEEDS, 0, U8, Ro, No, 2);
     od.insert(obj::HOMING_SPEEDS, 1, U32, Rw, No, (vmax / 4.0) as i64);
     od.insert(obj::HOMING_SPEEDS, 2, U32, Rw, No, (vmax / 20.0) as i64);
-    od.insert(obj::INTERPOLATION_PERIOD, 0, U8, Ro, No, 2);
-    od.insert(obj::INTERPOLATION_PERIOD, 1, U8, Rw, No, 2);
-    od.insert(obj::INTERPOLATION_PERIOD, 2, I8, Rw, No, -3);
+    od.insert(obj::INTERPOLATION_TIME_PERIOD, 0, U8, Ro, No, 2);
+    od.insert(obj::INTERPOLATION_TIME_PERIOD, 1, U8, Rw, No, 2);
+    od.insert(obj::INTERPOLATION_TIME_PERIOD, 2, I8, Rw, No, -3);
     od.insert(obj::FOLLOWING_ERROR_ACTUAL, 0, I32, Ro, Tx, 0);
     od.insert(
-        obj::SUPPORTED_MODES,
+        obj::SUPPORTED_DRIVE_MODES,
         0,
         U32,
         Ro,
@@ -439,13 +432,9 @@ fn build_od(cfg: &NodeConfig) -> ObjectDictionary {
     od
 }
 
-/// (index, sub, bytes) of a mapping entry.
-fn mapping_entry(entry: u32) -> (u16, u8, usize) {
-    (
-        (entry >> 16) as u16,
-        (entry >> 8) as u8,
-        (entry & 0xFF) as usize / 8,
-    )
+/// Bytes of the object a mapping entry maps.
+fn entry_bytes(e: MappingEntry) -> usize {
+    e.bits() as usize / 8
 }
 
 impl Drive {
@@ -608,9 +597,15 @@ impl Drive {
             return;
         }
         for n in 0..PDOS {
-            let cob_id = self.od.get(obj::RPDO_COMM + n as u16, 1).unwrap_or(0) as u32;
-            if cob_id & COB_INVALID == 0 && (cob_id & 0x7FF) as u16 == id {
-                let kind = self.od.get(obj::RPDO_COMM + n as u16, 2).unwrap_or(255);
+            let cob_id = self
+                .od
+                .get(obj::RPDO_COMM + n as u16, pdo_comm::COB_ID)
+                .unwrap_or(0) as u32;
+            if cob_id & pdo::COB_ID_INVALID == 0 && (cob_id & 0x7FF) as u16 == id {
+                let kind = self
+                    .od
+                    .get(obj::RPDO_COMM + n as u16, pdo_comm::TRANSMISSION_TYPE)
+                    .unwrap_or(255);
                 if kind <= 240 {
                     self.rpdo_pending[n] = Some(*frame);
                 } else {
@@ -648,7 +643,10 @@ impl Drive {
         self.refresh_status();
         self.sync_count = self.sync_count.wrapping_add(1);
         for n in 0..PDOS {
-            let kind = self.od.get(obj::TPDO_COMM + n as u16, 2).unwrap_or(255) as u32;
+            let kind = self
+                .od
+                .get(obj::TPDO_COMM + n as u16, pdo_comm::TRANSMISSION_TYPE)
+                .unwrap_or(255) as u32;
             let due = match kind {
                 1..=240 => self.sync_count.is_multiple_of(kind),
                 0 => true,
@@ -672,17 +670,25 @@ impl Drive {
             return;
         }
         for n in 0..PDOS {
-            let kind = self.od.get(obj::TPDO_COMM + n as u16, 2).unwrap_or(0);
+            let kind = self
+                .od
+                .get(obj::TPDO_COMM + n as u16, pdo_comm::TRANSMISSION_TYPE)
+                .unwrap_or(0);
             if kind != 254 && kind != 255 {
                 continue;
             }
             let Some(f) = self.pack_tpdo(n) else { continue };
             let inhibit = Duration::from_micros(
-                100 * self.od.get(obj::TPDO_COMM + n as u16, 3).unwrap_or(0) as u64,
+                100 * self
+                    .od
+                    .get(obj::TPDO_COMM + n as u16, pdo_comm::INHIBIT_TIME)
+                    .unwrap_or(0) as u64,
             )
             .max(MIN_EVENT_SPACING);
             let timer = Duration::from_millis(
-                self.od.get(obj::TPDO_COMM + n as u16, 5).unwrap_or(0) as u64,
+                self.od
+                    .get(obj::TPDO_COMM + n as u16, pdo_comm::EVENT_TIMER)
+                    .unwrap_or(0) as u64,
             );
             let since = self.tpdo_sent_at[n].map(|t| now.saturating_duration_since(t));
             let changed = self.tpdo_last[n] != Some(f);
@@ -698,54 +704,71 @@ impl Drive {
         }
     }
 
-    /// The TPDO frame of channel `n` from the current object values; `None` when invalid.
-    fn pack_tpdo(&self, n: usize) -> Option<Frame> {
-        let cob_id = self.od.get(obj::TPDO_COMM + n as u16, 1).ok()? as u32;
-        if cob_id & COB_INVALID != 0 {
+    /// The mapping held by mapping parameter object `map` (0x1600.. or 0x1A00..); `None` when
+    /// it is not one `canopen::pdo` accepts (writes are validated, so it always is).
+    fn mapping(&self, map: u16) -> Option<PdoMapping> {
+        let count = self.od.get(map, 0).ok()? as usize;
+        if count > pdo::MAX_ENTRIES {
             return None;
         }
-        let count = self.od.get(obj::TPDO_MAP + n as u16, 0).ok()? as u8;
-        let mut buf = [0u8; 8];
-        let mut pos = 0;
-        for sub in 1..=count {
-            let entry = self.od.get(obj::TPDO_MAP + n as u16, sub).ok()? as u32;
-            let (index, isub, bytes) = mapping_entry(entry);
-            if pos + bytes > 8 {
-                return None;
-            }
-            self.od
-                .read_into(index, isub, &mut buf[pos..pos + bytes])
-                .ok()?;
-            pos += bytes;
+        let mut entries = [MappingEntry::default(); pdo::MAX_ENTRIES];
+        for (sub, e) in (1..).zip(entries[..count].iter_mut()) {
+            *e = MappingEntry(self.od.get(map, sub).ok()? as u32);
         }
-        Frame::new((cob_id & 0x7FF) as u16, &buf[..pos])
+        PdoMapping::new(&entries[..count]).ok()
     }
 
-    fn apply_rpdo(&mut self, n: usize, frame: &Frame) {
-        let map = obj::RPDO_MAP + n as u16;
-        let count = self.od.get(map, 0).unwrap_or(0) as u8;
-        let mut total = 0;
-        for sub in 1..=count {
-            total += mapping_entry(self.od.get(map, sub).unwrap_or(0) as u32).2;
+    /// The TPDO frame of channel `n` from the current object values, packed by
+    /// `canopen::pdo` (the master decodes with the same code); `None` when invalid.
+    fn pack_tpdo(&self, n: usize) -> Option<Frame> {
+        let cob_id = self
+            .od
+            .get(obj::TPDO_COMM + n as u16, pdo_comm::COB_ID)
+            .ok()? as u32;
+        if cob_id & pdo::COB_ID_INVALID != 0 {
+            return None;
         }
-        if frame.len() < total {
+        let mapping = self.mapping(obj::TPDO_MAP + n as u16)?;
+        let mut values = [0u64; pdo::MAX_ENTRIES];
+        for (e, value) in mapping.entries().iter().zip(values.iter_mut()) {
+            let mut bytes = [0u8; 8];
+            self.od
+                .read_into(e.index(), e.sub(), &mut bytes[..entry_bytes(*e)])
+                .ok()?;
+            *value = u64::from_le_bytes(bytes);
+        }
+        mapping
+            .encode(cob_id as u16, &values[..mapping.entries().len()])
+            .ok()
+    }
+
+    /// Stores the objects an RPDO of channel `n` carries, unpacked by `canopen::pdo`. A frame
+    /// shorter than the mapping is dropped with EMCY 0x8210; bytes past the mapping are ignored.
+    fn apply_rpdo(&mut self, n: usize, frame: &Frame) {
+        let Some(mapping) = self.mapping(obj::RPDO_MAP + n as u16) else {
+            return;
+        };
+        let mapped = frame
+            .data()
+            .get(..mapping.byte_len())
+            .and_then(|data| Frame::new(frame.id(), data));
+        let mut values = [0u64; pdo::MAX_ENTRIES];
+        let Some(count) = mapped.and_then(|f| mapping.decode(&f, &mut values).ok()) else {
             self.emit_emcy(Emcy::new(
                 emcy::code::PDO_LENGTH_ERROR,
                 emcy::register::GENERIC | emcy::register::COMMUNICATION,
             ));
             return;
-        }
-        let data = frame.data();
-        let mut pos = 0;
-        for sub in 1..=count {
-            let (index, isub, bytes) = mapping_entry(self.od.get(map, sub).unwrap_or(0) as u32);
-            let chunk = &data[pos..pos + bytes];
-            pos += bytes;
-            if index == obj::MODE && !mode_acceptable(chunk[0] as i8) {
+        };
+        for (e, value) in mapping.entries().iter().zip(&values[..count]) {
+            let bytes = value.to_le_bytes();
+            let chunk = &bytes[..entry_bytes(*e)];
+            let (index, sub) = (e.index(), e.sub());
+            if index == obj::MODES_OF_OPERATION && !mode_acceptable(chunk[0] as i8) {
                 continue;
             }
-            if self.od.store(index, isub, chunk).is_ok() {
-                self.after_write(index, isub);
+            if self.od.store(index, sub, chunk).is_ok() {
+                self.after_write(index, sub);
             }
         }
     }
@@ -820,7 +843,9 @@ impl Drive {
         let out_of_range = OdError::OutOfRange { index, sub };
         let device_state = OdError::DeviceState { index, sub };
         match index {
-            obj::MODE if !mode_acceptable(value as u8 as i8) => return Err(out_of_range),
+            obj::MODES_OF_OPERATION if !mode_acceptable(value as u8 as i8) => {
+                return Err(out_of_range)
+            }
             i if (obj::RPDO_COMM..obj::RPDO_COMM + 4).contains(&i)
                 || (obj::TPDO_COMM..obj::TPDO_COMM + 4).contains(&i) =>
             {
@@ -828,8 +853,8 @@ impl Drive {
                 match sub {
                     1 => {
                         let extended = value & (1 << 29) != 0;
-                        let was_valid = current & COB_INVALID == 0;
-                        let stays_valid = value & COB_INVALID == 0;
+                        let was_valid = current & pdo::COB_ID_INVALID == 0;
+                        let stays_valid = value & pdo::COB_ID_INVALID == 0;
                         if extended || (was_valid && stays_valid && (value ^ current) & 0x7FF != 0)
                         {
                             return Err(out_of_range);
@@ -850,7 +875,7 @@ impl Drive {
                     (obj::TPDO_COMM + (i - obj::TPDO_MAP), Mappable::Tx)
                 };
                 let cob_id = self.od.get(comm, 1).unwrap_or(0) as u32;
-                if cob_id & COB_INVALID == 0 {
+                if cob_id & pdo::COB_ID_INVALID == 0 {
                     return Err(device_state);
                 }
                 if sub == 0 {
@@ -887,7 +912,8 @@ impl Drive {
         entry: u32,
         dir: Mappable,
     ) -> Result<(), OdError> {
-        let (oi, os, bytes) = mapping_entry(entry);
+        let e = MappingEntry(entry);
+        let (oi, os, bytes) = (e.index(), e.sub(), entry_bytes(e));
         let not_mappable = OdError::NotMappable { index, sub };
         if entry & 0x7 != 0 {
             return Err(not_mappable);
@@ -906,7 +932,7 @@ impl Drive {
                 let cw = self.od.get(index, 0).unwrap_or(0) as u16;
                 self.apply_controlword(cw);
             }
-            obj::MODE => {
+            obj::MODES_OF_OPERATION => {
                 let code = self.od.get(index, 0).unwrap_or(0) as i8;
                 if let Ok(mode) = ModeOfOperation::from_code(code) {
                     self.set_mode(mode);
@@ -996,7 +1022,9 @@ impl Drive {
     }
 
     fn set_mode(&mut self, mode: ModeOfOperation) {
-        let _ = self.od.set(obj::MODE_DISPLAY, 0, i64::from(mode.code()));
+        let _ = self
+            .od
+            .set(obj::MODES_OF_OPERATION_DISPLAY, 0, i64::from(mode.code()));
         if mode == self.mode {
             return;
         }
@@ -1052,8 +1080,8 @@ impl Drive {
 
     /// The interpolation period (0x60C2: value times ten to the power), at least 100 µs.
     fn interpolation_period(&self) -> f64 {
-        let value = self.od.get(obj::INTERPOLATION_PERIOD, 1).unwrap_or(2) as f64;
-        let power = self.od.get(obj::INTERPOLATION_PERIOD, 2).unwrap_or(-3) as i32;
+        let value = self.od.get(obj::INTERPOLATION_TIME_PERIOD, 1).unwrap_or(2) as f64;
+        let power = self.od.get(obj::INTERPOLATION_TIME_PERIOD, 2).unwrap_or(-3) as i32;
         (value * 10f64.powi(power)).max(1e-4)
     }
 
@@ -1072,8 +1100,8 @@ impl Drive {
     }
 
     fn limits(&self) -> (f64, f64, bool) {
-        let min = self.od.get(obj::SOFTWARE_LIMITS, 1).unwrap_or(0) as f64;
-        let max = self.od.get(obj::SOFTWARE_LIMITS, 2).unwrap_or(0) as f64;
+        let min = self.od.get(obj::SOFTWARE_POSITION_LIMITS, 1).unwrap_or(0) as f64;
+        let max = self.od.get(obj::SOFTWARE_POSITION_LIMITS, 2).unwrap_or(0) as f64;
         (min, max, min < max)
     }
 

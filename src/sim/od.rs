@@ -281,54 +281,91 @@ impl ObjectDictionary {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::canopen::objects::{DEVICE_NAME, SOFTWARE_POSITION_LIMITS, STATUSWORD};
+
+    /// An index this dictionary does not hold.
+    const ABSENT: u16 = 0x6042;
 
     fn od() -> ObjectDictionary {
         let mut od = ObjectDictionary::new();
-        od.insert(0x6041, 0, DataType::U16, Access::Ro, Mappable::Tx, 0x250);
-        od.insert(0x607D, 1, DataType::I32, Access::Rw, Mappable::No, -5);
-        od.insert(0x607D, 2, DataType::I32, Access::Rw, Mappable::No, 5);
-        od.insert_str(0x1008, 0, "long device name");
+        od.insert(
+            STATUSWORD,
+            0,
+            DataType::U16,
+            Access::Ro,
+            Mappable::Tx,
+            0x250,
+        );
+        od.insert(
+            SOFTWARE_POSITION_LIMITS,
+            1,
+            DataType::I32,
+            Access::Rw,
+            Mappable::No,
+            -5,
+        );
+        od.insert(
+            SOFTWARE_POSITION_LIMITS,
+            2,
+            DataType::I32,
+            Access::Rw,
+            Mappable::No,
+            5,
+        );
+        od.insert_str(DEVICE_NAME, 0, "long device name");
         od
     }
 
     #[test]
     fn missing_object_and_sub_index_are_distinguished() {
         let od = od();
-        assert_eq!(od.read(0x6042, 0), Err(OdError::NoObject { index: 0x6042 }));
+        assert_eq!(od.read(ABSENT, 0), Err(OdError::NoObject { index: ABSENT }));
         assert_eq!(
-            od.read(0x607D, 3),
+            od.read(SOFTWARE_POSITION_LIMITS, 3),
             Err(OdError::NoSubIndex {
-                index: 0x607D,
+                index: SOFTWARE_POSITION_LIMITS,
                 sub: 3
             })
         );
-        assert_eq!(od.read(0x607D, 3).unwrap_err().abort_code(), 0x0609_0011);
-        assert_eq!(od.read(0x6042, 0).unwrap_err().abort_code(), 0x0602_0000);
+        assert_eq!(
+            od.read(SOFTWARE_POSITION_LIMITS, 3)
+                .unwrap_err()
+                .abort_code(),
+            0x0609_0011
+        );
+        assert_eq!(od.read(ABSENT, 0).unwrap_err().abort_code(), 0x0602_0000);
     }
 
     #[test]
     fn signed_values_and_strings() {
         let mut od = od();
-        assert_eq!(od.get(0x607D, 1).unwrap(), -5);
-        od.set(0x607D, 1, -100_000).unwrap();
-        assert_eq!(od.read(0x607D, 1).unwrap(), &(-100_000i32).to_le_bytes());
-        assert_eq!(od.read(0x1008, 0).unwrap(), b"long device name");
+        assert_eq!(od.get(SOFTWARE_POSITION_LIMITS, 1).unwrap(), -5);
+        od.set(SOFTWARE_POSITION_LIMITS, 1, -100_000).unwrap();
+        assert_eq!(
+            od.read(SOFTWARE_POSITION_LIMITS, 1).unwrap(),
+            &(-100_000i32).to_le_bytes()
+        );
+        assert_eq!(od.read(DEVICE_NAME, 0).unwrap(), b"long device name");
     }
 
     #[test]
     fn write_checks() {
         let od = od();
         assert_eq!(
-            od.check_write(0x6041, 0, &[0, 0]),
+            od.check_write(STATUSWORD, 0, &[0, 0]),
             Err(OdError::ReadOnly {
-                index: 0x6041,
+                index: STATUSWORD,
                 sub: 0
             })
         );
         assert_eq!(
-            od.check_write(0x607D, 1, &[0, 0]).unwrap_err().abort_code(),
+            od.check_write(SOFTWARE_POSITION_LIMITS, 1, &[0, 0])
+                .unwrap_err()
+                .abort_code(),
             0x0607_0013
         );
-        assert!(od.check_write(0x607D, 1, &[0, 0, 0, 0]).is_ok());
+        assert!(od
+            .check_write(SOFTWARE_POSITION_LIMITS, 1, &[0, 0, 0, 0])
+            .is_ok());
     }
 }

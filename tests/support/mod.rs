@@ -13,6 +13,7 @@ use cannula::can::inproc::InprocBus;
 use cannula::can::Bus;
 use cannula::canopen::emcy::Emcy;
 use cannula::canopen::nmt::{bootup_frame, heartbeat_frame, NmtRequest, NmtState};
+use cannula::canopen::objects;
 use cannula::canopen::pdo::{CspCommand, CspFeedback};
 use cannula::canopen::sdo::{AbortCode, ObjectDictionary, SdoServer};
 use cannula::canopen::NodeId;
@@ -30,8 +31,9 @@ impl ObjectDictionary for Od {
         Ok(v.len())
     }
     fn write(&mut self, index: u16, sub: u8, data: &[u8]) -> Result<(), AbortCode> {
-        if index == 0x6060 {
-            self.0.insert((0x6061, 0), data.to_vec());
+        if index == objects::MODES_OF_OPERATION {
+            self.0
+                .insert((objects::MODES_OF_OPERATION_DISPLAY, 0), data.to_vec());
         }
         self.0.insert((index, sub), data.to_vec());
         Ok(())
@@ -66,7 +68,7 @@ pub fn spawn_slaves(mut bus: InprocBus, nodes: Vec<u8>, script: Arc<Script>) -> 
             .map(|&id| {
                 let node = NodeId::new(id).unwrap();
                 let mut od = BTreeMap::new();
-                od.insert((0x6061, 0), vec![0]);
+                od.insert((objects::MODES_OF_OPERATION_DISPLAY, 0), vec![0]);
                 Slave {
                     node,
                     nmt: NmtState::PreOperational,
@@ -108,10 +110,14 @@ pub fn spawn_slaves(mut bus: InprocBus, nodes: Vec<u8>, script: Arc<Script>) -> 
                     }
                 } else if f.id() == 0x600 + id {
                     if let Some(resp) = s.sdo.handle(&f, &mut s.od) {
-                        s.od.0
-                            .insert((0x6041, 0), statusword(s).to_le_bytes().to_vec());
-                        s.od.0
-                            .insert((0x6064, 0), s.position.to_le_bytes().to_vec());
+                        s.od.0.insert(
+                            (objects::STATUSWORD, 0),
+                            statusword(s).to_le_bytes().to_vec(),
+                        );
+                        s.od.0.insert(
+                            (objects::POSITION_ACTUAL, 0),
+                            s.position.to_le_bytes().to_vec(),
+                        );
                         bus.send(&resp).unwrap();
                     }
                 } else if f.id() == 0x200 + id && s.nmt == NmtState::Operational {
