@@ -8,15 +8,13 @@ use cannula::can::inproc::InprocBus;
 use cannula::can::msgpack::{decode, encode, Decoded, MAX_ENCODED_LEN};
 use cannula::can::{Bus, ErrorFrame, Frame, Timestamp};
 
-#[path = "can_support/alloc_counter.rs"]
-mod alloc_counter;
-use alloc_counter::allocations_in;
+mod alloc_support;
+use alloc_support::allocations_in;
 
 #[test]
 fn the_counter_sees_allocations() {
     // Guard against a counter that never counts (the other tests would pass vacuously).
-    let n = allocations_in(|| drop(std::hint::black_box(vec![1u8; 64])));
-    assert!(n >= 1);
+    alloc_support::assert_the_counter_counts();
 }
 
 #[test]

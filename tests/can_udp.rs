@@ -10,9 +10,8 @@ use cannula::can::msgpack::{encode, MAX_ENCODED_LEN};
 use cannula::can::udp::UdpBus;
 use cannula::can::{Bus, BusSpec, CanError, Frame, DEFAULT_UDP_GROUP};
 
-#[path = "can_support/alloc_counter.rs"]
-mod alloc_counter;
-use alloc_counter::allocations_in;
+mod alloc_support;
+use alloc_support::allocations_in;
 
 const WAIT: Duration = Duration::from_secs(5);
 

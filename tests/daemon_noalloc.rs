@@ -5,11 +5,12 @@
 //! other threads) enables, homes, moves the tip, moves the joints, jogs, stops, e-stops and
 //! resets the fault. Joint plans are built and freed off the loop, as in the daemon.
 
+mod alloc_support;
 mod daemon_support;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::time::Duration;
+
+use alloc_support::{assert_the_counter_counts, counted, Counts};
 
 use cannula::control::bus_tap::RecordingBus;
 use cannula::control::cycle::{ring_pair, ControlCycle, CycleSetup};
@@ -26,69 +27,9 @@ use cannula::server::{
 };
 use daemon_support::*;
 
-struct Counting;
-
-thread_local! {
-    // Const-initialised without destructors: touching them from the allocator never allocates.
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-    static FREES: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count(c: &'static std::thread::LocalKey<Cell<u64>>) {
-    // try_with: the allocator may run while this thread's locals are being torn down.
-    let _ = ARMED.try_with(|armed| {
-        if armed.get() {
-            let _ = c.try_with(|n| n.set(n.get() + 1));
-        }
-    });
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count(&ALLOCS);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count(&ALLOCS);
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        count(&FREES);
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count(&ALLOCS);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static ALLOCATOR: Counting = Counting;
-
-/// Runs `f` with the counter armed on this thread; returns its result, allocations and frees.
-fn armed<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
-    ALLOCS.with(|n| n.set(0));
-    FREES.with(|n| n.set(0));
-    ARMED.with(|a| a.set(true));
-    let r = f();
-    ARMED.with(|a| a.set(false));
-    (r, ALLOCS.with(|n| n.get()), FREES.with(|n| n.get()))
-}
-
 #[test]
 fn the_counter_sees_an_allocation_and_a_free() {
-    let (len, allocs, frees) = armed(|| {
-        let v = std::hint::black_box(vec![7u8; 32]);
-        v.len()
-    });
-    assert_eq!(len, 32);
-    assert_eq!(allocs, 1, "the deliberate allocation was not counted");
-    assert_eq!(frees, 1, "the deliberate free was not counted");
-    // Disarmed: nothing more is counted.
-    drop(std::hint::black_box(vec![1u8; 8]));
-    let counted = ALLOCS.with(|n| n.get()) + FREES.with(|n| n.get());
-    assert_eq!(counted, 2, "counting continued after disarming");
+    assert_the_counter_counts();
 }
 
 /// The operator's side of the run: every mode of the loop, with replies checked.
@@ -281,18 +222,17 @@ fn a_full_session_of_cycles_neither_allocates_nor_frees() {
         monotonic_ns(),
     );
     let mut timer = PeriodicTimer::new(period);
-    let (mut allocs, mut frees, mut cycles) = (0u64, 0u64, 0u64);
+    let (mut counts, mut cycles) = (Counts::default(), 0u64);
     let mut first_allocating_cycle = None;
     // At most 60 s of cycles; the script takes a few seconds.
     while !script.is_finished() && cycles < 30_000 {
         let tick = timer.wait();
         let now = monotonic_ns();
-        let ((), a, f) = armed(|| cycle.run(&tick, now));
-        if a + f > 0 && first_allocating_cycle.is_none() {
-            first_allocating_cycle = Some((tick.cycle, cycle.mode(), a, f));
+        let ((), c) = counted(|| cycle.run(&tick, now));
+        if c.total() > 0 && first_allocating_cycle.is_none() {
+            first_allocating_cycle = Some((tick.cycle, cycle.mode(), c));
         }
-        allocs += a;
-        frees += f;
+        counts += c;
         cycles += 1;
     }
     let motions = runtime
@@ -302,9 +242,9 @@ fn a_full_session_of_cycles_neither_allocates_nor_frees() {
     assert_eq!(motions, 6);
     assert!(cycles > 1000, "only {cycles} cycles");
     assert_eq!(
-        (allocs, frees),
-        (0, 0),
-        "the cycle allocated/freed over {cycles} cycles; first at (cycle, mode, allocs, frees) \
+        counts,
+        Counts::default(),
+        "the cycle allocated/freed over {cycles} cycles; first at (cycle, mode, counts) \
          {first_allocating_cycle:?}"
     );
 

@@ -1,57 +1,17 @@
 //! The loop-side push never allocates: a counting global allocator watches the pushing thread
 //! while it pushes states and CAN frames, both into free slots and into full rings.
 
+mod alloc_support;
 mod record_support;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
+use alloc_support::{assert_the_counter_counts, counted};
 use cannula::record::Recorder;
 use record_support::*;
-
-struct Counting;
-
-thread_local! {
-    // Const-initialised, no destructor: reading it from the allocator never allocates.
-    static WATCHING: Cell<bool> = const { Cell::new(false) };
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if WATCHING.with(|w| w.get()) {
-            ALLOCATIONS.with(|a| a.set(a.get() + 1));
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if WATCHING.with(|w| w.get()) {
-            ALLOCATIONS.with(|a| a.set(a.get() + 1));
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static ALLOCATOR: Counting = Counting;
-
-fn watched<R>(f: impl FnOnce() -> R) -> (R, u64) {
-    ALLOCATIONS.with(|a| a.set(0));
-    WATCHING.with(|w| w.set(true));
-    let r = f();
-    WATCHING.with(|w| w.set(false));
-    (r, ALLOCATIONS.with(|a| a.get()))
-}
 
 #[test]
 fn counting_allocator_sees_allocations() {
     // The harness itself must be able to fail.
-    let (v, n) = watched(|| vec![1u8; 16]);
-    assert_eq!(v.len(), 16);
-    assert!(n >= 1);
+    assert_the_counter_counts();
 }
 
 #[test]
@@ -76,7 +36,7 @@ fn loop_side_push_does_not_allocate() {
         .collect();
 
     let fault = cannula::record::LoopEvent::new(T0_NS, cannula::record::LogLevel::Error, "EMCY");
-    let ((accepted, dropped), allocations) = watched(|| {
+    let ((accepted, dropped), counts) = counted(|| {
         let mut accepted = 0u64;
         for (c, s) in records.iter().enumerate() {
             accepted += rings.push_state(s) as u64;
@@ -94,7 +54,7 @@ fn loop_side_push_does_not_allocate() {
             rings.state_dropped() + rings.can_dropped() + rings.event_dropped(),
         )
     });
-    assert_eq!(allocations, 0, "the loop-side push allocated");
+    assert_eq!(counts.allocations, 0, "the loop-side push allocated");
     assert_eq!(
         accepted + dropped,
         2000 * (1 + FRAMES_PER_CYCLE as u64) + 500

@@ -10,9 +10,8 @@ use cannula::can::socketcan_bus::SocketCanBus;
 use cannula::can::{error_class, Bus, BusSpec, CanError, ErrorKind, Frame};
 use socketcan::{CanFrame, EmbeddedFrame, ExtendedId, Socket, StandardId};
 
-#[path = "can_support/alloc_counter.rs"]
-mod alloc_counter;
-use alloc_counter::allocations_in;
+mod alloc_support;
+use alloc_support::allocations_in;
 
 const WAIT: Duration = Duration::from_secs(5);
 

@@ -1,0 +1,50 @@
+//! The control loop's kinematics calls allocate nothing after setup: forward kinematics, the
+//! equilibrium, the Jacobian, a warm inverse kinematics solve, and a cold solve on a built table.
+//! Only allocations on the test's own thread count (the harness's threads may allocate while it
+//! runs, e.g. on a loaded machine).
+
+mod alloc_support;
+
+use alloc_support::{assert_the_counter_counts, counted};
+use cannula::config::Config;
+use cannula::kinematics::{IkOptions, IkTarget, Joints, Model};
+
+#[test]
+fn the_counter_counts() {
+    assert_the_counter_counts();
+}
+
+#[test]
+fn hot_path_does_not_allocate() {
+    let (c, _) = Config::load(concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml")).unwrap();
+    let m = Model::from_config(&c).unwrap();
+    let table = m.seed_table(256);
+    let mut q = Joints::new(&[-150.0, -110.0, -70.0], &[0.3, 1.9, -0.7]).unwrap();
+    let mut sol = m.forward(&q, None).unwrap();
+    let opts = IkOptions::default();
+
+    let mut reached = 0;
+    let ((), counts) = counted(|| {
+        for k in 0..200 {
+            q.alpha_rad[1] += 0.002;
+            q.beta_mm[2] -= 0.01;
+            sol = m.forward(&q, Some(sol.theta())).unwrap();
+            let eq = m.equilibrium(&q, Some(sol.theta())).unwrap();
+            let jac = m.jacobian(&q, &sol).unwrap();
+            std::hint::black_box((&eq, &jac));
+            let mut target = IkTarget::from_solution(&sol, k % 2 == 0, false);
+            target.position_mm.y += 0.1;
+            let r = m.inverse(&target, &q, Some(sol.theta()), &opts).unwrap();
+            reached += r.reachable as usize;
+            let mut clamped = r.joints;
+            m.clamp_to_feasible(&mut clamped);
+            m.check_joints(&clamped).unwrap();
+            if k % 50 == 0 {
+                let c = m.inverse_cold(&target, &table, &opts).unwrap();
+                std::hint::black_box(&c);
+            }
+        }
+    });
+    assert_eq!(counts.allocations, 0, "allocations on the hot path");
+    assert!(reached > 150, "warm IK reached only {reached} of 200");
+}
