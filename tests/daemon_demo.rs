@@ -74,6 +74,27 @@ fn demo_tour_reaches_every_target_and_records_it() {
 
     let rec = Recording::read(&single_recording(&runs));
     let states = rec.topic("/cannula/state");
+    // The summary's stall line tells what the states record: no recorder drops above, so every
+    // cycle that ran is here with the periods it skipped before it.
+    let stalls = stdout
+        .lines()
+        .find(|l| l.starts_with("stalls: "))
+        .unwrap_or_else(|| panic!("no stalls line:\n{stdout}"));
+    let skips: Vec<u64> = states
+        .iter()
+        .map(|s| s["missed_cycles"].as_u64().expect("missed_cycles"))
+        .filter(|&m| m > 0)
+        .collect();
+    if skips.is_empty() {
+        assert_eq!(stalls, "stalls: none (no period was skipped)");
+    } else {
+        let expected = format!(
+            "stalls: {} wake-ups skipped {} periods in all; worst stall ",
+            skips.len(),
+            skips.iter().sum::<u64>()
+        );
+        assert!(stalls.starts_with(&expected), "{stalls} vs {expected}");
+    }
     assert!(states.len() > 1000, "only {} states", states.len());
     // Each target is visited: some recorded measured tip lies within tolerance of it
     // (the printed figure is cross-checked against the recording, not trusted).

@@ -322,13 +322,41 @@ fn build_od(cfg: &NodeConfig) -> ObjectDictionary {
         let rpdo = u32::from(cob::RPDO1 + 0x100 * n) + id;
         let tpdo = u32::from(cob::TPDO1 + 0x100 * n) + id;
         od.insert(obj::RPDO_COMM + n, 0, U8, Ro, No, 2);
-        od.insert(obj::RPDO_COMM + n, 1, U32, Rw, No, i64::from(rpdo | valid));
-        od.insert(obj::RPDO_COMM + n, 2, U8, Rw, No, 1);
+        od.insert(
+            obj::RPDO_COMM + n,
+            pdo_comm::COB_ID,
+            U32,
+            Rw,
+            No,
+            i64::from(rpdo | valid),
+        );
+        od.insert(
+            obj::RPDO_COMM + n,
+            pdo_comm::TRANSMISSION_TYPE,
+            U8,
+            Rw,
+            No,
+            1,
+        );
         od.insert(obj::TPDO_COMM + n, 0, U8, Ro, No, 5);
-        od.insert(obj::TPDO_COMM + n, 1, U32, Rw, No, i64::from(tpdo | valid));
-        od.insert(obj::TPDO_COMM + n, 2, U8, Rw, No, 1);
-        od.insert(obj::TPDO_COMM + n, 3, U16, Rw, No, 0);
-        od.insert(obj::TPDO_COMM + n, 5, U16, Rw, No, 0);
+        od.insert(
+            obj::TPDO_COMM + n,
+            pdo_comm::COB_ID,
+            U32,
+            Rw,
+            No,
+            i64::from(tpdo | valid),
+        );
+        od.insert(
+            obj::TPDO_COMM + n,
+            pdo_comm::TRANSMISSION_TYPE,
+            U8,
+            Rw,
+            No,
+            1,
+        );
+        od.insert(obj::TPDO_COMM + n, pdo_comm::INHIBIT_TIME, U16, Rw, No, 0);
+        od.insert(obj::TPDO_COMM + n, pdo_comm::EVENT_TIMER, U16, Rw, No, 0);
         od.insert(obj::RPDO_MAP + n, 0, U8, Rw, No, 0);
         od.insert(obj::TPDO_MAP + n, 0, U8, Rw, No, 0);
         for sub in 1..=8 {
@@ -849,7 +877,7 @@ impl Drive {
             i if (obj::RPDO_COMM..obj::RPDO_COMM + 4).contains(&i)
                 || (obj::TPDO_COMM..obj::TPDO_COMM + 4).contains(&i) =>
             {
-                let current = self.od.get(index, 1).unwrap_or(0) as u32;
+                let current = self.od.get(index, pdo_comm::COB_ID).unwrap_or(0) as u32;
                 match sub {
                     1 => {
                         let extended = value & (1 << 29) != 0;
@@ -874,7 +902,7 @@ impl Drive {
                 } else {
                     (obj::TPDO_COMM + (i - obj::TPDO_MAP), Mappable::Tx)
                 };
-                let cob_id = self.od.get(comm, 1).unwrap_or(0) as u32;
+                let cob_id = self.od.get(comm, pdo_comm::COB_ID).unwrap_or(0) as u32;
                 if cob_id & pdo::COB_ID_INVALID == 0 {
                     return Err(device_state);
                 }
