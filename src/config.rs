@@ -176,6 +176,16 @@ impl Config {
         };
         section(self.bus.validate())?;
         section(self.control.validate(self.tubes.len()))?;
+        if self.control.max_stall_ms >= self.bus.heartbeat_timeout_ms as f64 {
+            // A longer stall is first seen as every drive's heartbeat lost.
+            return Err(invalid(
+                "control.max_stall_ms".into(),
+                format!(
+                    "must be below bus.heartbeat_timeout_ms ({} ms), got {}",
+                    self.bus.heartbeat_timeout_ms, self.control.max_stall_ms
+                ),
+            ));
+        }
         section(self.safety.validate())?;
         validate_axes(&self.axes, self.tubes.len())?;
         if let Err(e) = self.server.validate() {
@@ -568,6 +578,42 @@ extension_max_mm = 0.0
         assert_eq!(c.tubes.len(), 2);
         assert!(w.is_empty(), "{w:?}");
         assert_eq!(c.model, ModelConfig::default());
+    }
+
+    #[test]
+    fn the_stall_limit_is_validated_with_its_key_and_range() {
+        let with = |v: &str| format!("{TWO}\n[control]\nmax_stall_ms = {v}\n");
+        let (c, _) = Config::from_toml_str(TWO).unwrap();
+        assert_eq!(c.control.max_stall_ms, 100.0);
+        let (c, _) = Config::from_toml_str(&with("2.0")).unwrap();
+        assert_eq!(
+            c.control.max_stall_ms, 2.0,
+            "one period at 500 Hz is allowed"
+        );
+        for bad in [
+            "nan", "inf", "-inf", "1e308", "1e-300", "0.0", "-5.0", "1.9", "500.0",
+        ] {
+            let msg = Config::from_toml_str(&with(bad)).unwrap_err().to_string();
+            assert!(
+                msg.contains("control.max_stall_ms") && msg.contains("one period"),
+                "{bad}: {msg}"
+            );
+        }
+        // Below the 500 ms ceiling but not below the master's watch of the drives' heartbeats.
+        let msg = Config::from_toml_str(&with("300.0"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("control.max_stall_ms") && msg.contains("bus.heartbeat_timeout_ms"),
+            "{msg}"
+        );
+        let text =
+            format!("{TWO}\n[bus]\nheartbeat_timeout_ms = 400\n[control]\nmax_stall_ms = 300.0\n");
+        assert!(Config::from_toml_str(&text).is_ok());
+        let msg = Config::from_toml_str("[control]\nmax_stall_ms = \"fast\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("max_stall_ms"), "{msg}");
     }
 
     #[test]
