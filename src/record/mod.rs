@@ -56,7 +56,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, SyncSender, TrySendError};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -271,6 +271,30 @@ struct DropCounters {
     asynchronous: AtomicU64,
 }
 
+/// Whether the writer is still recording: set once, by the writer thread, when it stops on an
+/// error (a full disk, a failed write). Shared with every handle so the operator side can say so.
+#[derive(Debug, Default)]
+struct Health {
+    failure: OnceLock<String>,
+}
+
+impl Health {
+    fn fail(&self, error: &RecordError) {
+        // With its causes: "MCAP error while flushing ...: I/O error ...: No space left on device".
+        let mut text = error.to_string();
+        let mut source = std::error::Error::source(error);
+        while let Some(cause) = source {
+            let cause_text = cause.to_string();
+            if !text.contains(&cause_text) {
+                text.push_str(": ");
+                text.push_str(&cause_text);
+            }
+            source = cause.source();
+        }
+        let _ = self.failure.set(text);
+    }
+}
+
 /// The loop's end of the recorder: push records, never wait.
 ///
 /// Owned by the control-loop thread (it is `Send`, not `Clone`: each ring has one producer).
@@ -386,6 +410,7 @@ enum AsyncMessage {
 pub struct RecorderHandle {
     tx: SyncSender<AsyncMessage>,
     drops: Arc<DropCounters>,
+    health: Arc<Health>,
     capacity: usize,
 }
 
@@ -469,6 +494,12 @@ impl RecorderHandle {
     pub fn mark(&self, note: impl Into<String>) -> Result<(), RecordError> {
         self.event(LogLevel::Info, "mark", note)
     }
+
+    /// Why the writer stopped recording (e.g. the disk is full), or `None` while it records.
+    /// Once set it stays set: the rest of the run is not in the file.
+    pub fn failure(&self) -> Option<&str> {
+        self.health.failure.get().map(String::as_str)
+    }
 }
 
 /// What a finished recording holds.
@@ -487,6 +518,7 @@ pub struct RecordingSummary {
 pub struct Recorder {
     tx: SyncSender<AsyncMessage>,
     drops: Arc<DropCounters>,
+    health: Arc<Health>,
     capacity: usize,
     partial_path: PathBuf,
     thread: Option<JoinHandle<Result<RecordingSummary, RecordError>>>,
@@ -508,6 +540,7 @@ impl Recorder {
         let (event_tx, event_rx) = rtrb::RingBuffer::new(config.event_ring_capacity);
         let (tx, rx) = mpsc::sync_channel(config.async_queue_capacity);
         let drops = Arc::new(DropCounters::default());
+        let health = Arc::new(Health::default());
         let capacity = config.async_queue_capacity;
 
         let mut file = writer::open_recording(&config, now_ns())?;
@@ -520,6 +553,7 @@ impl Recorder {
             (state_rx, can_rx, event_rx),
             rx,
             drops.clone(),
+            health.clone(),
         );
         let thread = std::thread::Builder::new()
             .name("cannula-recorder".into())
@@ -529,6 +563,7 @@ impl Recorder {
             Recorder {
                 tx,
                 drops: drops.clone(),
+                health,
                 capacity,
                 partial_path,
                 thread: Some(thread),
@@ -550,8 +585,15 @@ impl Recorder {
         RecorderHandle {
             tx: self.tx.clone(),
             drops: self.drops.clone(),
+            health: self.health.clone(),
             capacity: self.capacity,
         }
+    }
+
+    /// Why the writer stopped recording, or `None` while it records (see
+    /// [`RecorderHandle::failure`]).
+    pub fn failure(&self) -> Option<&str> {
+        self.health.failure.get().map(String::as_str)
     }
 
     /// The file being written (`NAME.mcap.partial`).

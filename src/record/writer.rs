@@ -16,12 +16,17 @@ use mcap::records::{MessageHeader, Metadata};
 use super::messages::{self, LogLevel, LogMessage, RecorderStats, StatsMessage, Time};
 use super::{
     now_ns, schemas, topics, AsyncMessage, BackboneFn, CanRecord, Compression, DropCounters,
-    LoopEvent, RecordError, RecorderConfig, RecordingSummary, StateRecord, MAX_COMPRESSION_THREADS,
-    PARTIAL_SUFFIX, POLL_INTERVAL,
+    Health, LoopEvent, RecordError, RecorderConfig, RecordingSummary, StateRecord,
+    MAX_COMPRESSION_THREADS, PARTIAL_SUFFIX, POLL_INTERVAL,
 };
 
 /// How often the recorder's own counters are written.
 const STATS_INTERVAL: Duration = Duration::from_secs(1);
+
+/// Operator-side messages (commands, events, marks) handled between two drains of the loop's
+/// rings: a flood of operator traffic then delays only itself (its queue fills and drops, counted)
+/// and never makes the state and CAN rings overflow.
+const ASYNC_BUDGET_PER_PASS: usize = 64;
 
 /// The file handle under the MCAP writer: buffered, and `flush` also `fsync`s when asked, so a
 /// chunk closed by the timer survives a power loss, not only a crash.
@@ -397,6 +402,7 @@ pub(super) struct WriterThread {
     event_rx: rtrb::Consumer<LoopEvent>,
     rx: Receiver<AsyncMessage>,
     drops: Arc<DropCounters>,
+    health: Arc<Health>,
     buf: Vec<u8>,
     text: String,
     flush_interval: Duration,
@@ -415,6 +421,7 @@ impl WriterThread {
         (state_rx, can_rx, event_rx): LoopRings,
         rx: Receiver<AsyncMessage>,
         drops: Arc<DropCounters>,
+        health: Arc<Health>,
     ) -> Self {
         WriterThread {
             file,
@@ -425,6 +432,7 @@ impl WriterThread {
             event_rx,
             rx,
             drops,
+            health,
             buf: Vec::with_capacity(4096),
             text: String::new(),
             flush_interval: config.flush_interval,
@@ -436,35 +444,43 @@ impl WriterThread {
         }
     }
 
-    pub(super) fn run(mut self) -> Result<RecordingSummary, RecordError> {
-        match self.run_until_finish() {
-            Ok(()) => {
-                self.write_stats(now_ns())?;
-                let stats = self.stats;
-                let mut summary = self.file.finish()?;
-                summary.stats = stats;
-                Ok(summary)
-            }
-            Err(e) => {
-                // The partial file stays for `cannula recover`; the loop keeps running and its
-                // pushes are counted as drops once the rings fill.
-                tracing::error!(error = %e, "recorder stopped");
-                Err(e)
-            }
+    pub(super) fn run(self) -> Result<RecordingSummary, RecordError> {
+        let health = self.health.clone();
+        let result = self.run_and_finish();
+        if let Err(e) = &result {
+            // The partial file stays for `cannula recover`; the loop keeps running and its
+            // pushes are counted as drops once the rings fill. The operator side sees `health`.
+            health.fail(e);
+            tracing::error!(error = %e, "recorder stopped: the rest of the run is not recorded");
         }
+        result
+    }
+
+    fn run_and_finish(mut self) -> Result<RecordingSummary, RecordError> {
+        self.run_until_finish()?;
+        self.write_stats(now_ns())?;
+        let stats = self.stats;
+        let mut summary = self.file.finish()?;
+        summary.stats = stats;
+        Ok(summary)
     }
 
     fn run_until_finish(&mut self) -> Result<(), RecordError> {
         let mut last_flush = Instant::now();
         let mut last_stats = Instant::now();
         loop {
-            let finish = match self.rx.recv_timeout(POLL_INTERVAL) {
-                Ok(msg) => self.handle_async(msg)? || self.drain_async()?,
+            let mut finish = match self.rx.recv_timeout(POLL_INTERVAL) {
+                Ok(msg) => self.handle_async(msg)?,
                 Err(RecvTimeoutError::Timeout) => false,
                 // Every handle and the recorder are gone: finish what we have.
                 Err(RecvTimeoutError::Disconnected) => true,
             };
+            // The loop's rings first, then a bounded share of the operator queue.
             self.drain_rings()?;
+            if !finish {
+                finish = self.drain_async_budget(ASYNC_BUDGET_PER_PASS)?;
+                self.drain_rings()?;
+            }
             if finish {
                 // The queue may still hold messages sent before the finish request.
                 self.drain_async()?;
@@ -481,6 +497,22 @@ impl WriterThread {
                 self.file.flush()?;
             }
         }
+    }
+
+    /// Handles at most `budget` queued operator messages without waiting; `true` if a finish
+    /// was requested.
+    fn drain_async_budget(&mut self, budget: usize) -> Result<bool, RecordError> {
+        for _ in 0..budget {
+            match self.rx.try_recv() {
+                Ok(msg) => {
+                    if self.handle_async(msg)? {
+                        return Ok(true);
+                    }
+                }
+                Err(_) => break,
+            }
+        }
+        Ok(false)
     }
 
     /// Handles queued operator messages without waiting; `true` if a finish was requested.
