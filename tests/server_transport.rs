@@ -5,7 +5,7 @@ mod server_support;
 use std::os::unix::fs::{FileTypeExt, PermissionsExt};
 
 use cannula::server::testing::RecordingController;
-use cannula::server::{Server, ServerConfig, ServerError};
+use cannula::server::{Command, Server, ServerConfig, ServerError};
 use serde_json::json;
 use server_support::*;
 
@@ -137,10 +137,18 @@ async fn tcp_requires_the_token_and_checks_it() {
         .await;
     assert_eq!(error_code(&reply), "auth_failed");
     assert!(
+        reply["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("too many failed attempts"),
+        "a retry right after a failure is refused unchecked: {reply}"
+    );
+    assert!(
         server.controller.commands().is_empty(),
         "unauthenticated command executed"
     );
-    // The same connection can still authenticate.
+    // The same connection can still authenticate, once the back-off has passed.
+    tokio::time::sleep(cannula::server::AUTH_BACKOFF_START).await;
     let reply = c
         .request(json!({"id": 5, "cmd": "auth", "token": TOKEN}))
         .await;
@@ -168,11 +176,30 @@ async fn tcp_requires_the_token_and_checks_it() {
 
 #[tokio::test]
 async fn connections_beyond_the_limit_get_busy_and_the_others_keep_working() {
-    let server = TestServer::start_with(false, |c| c.max_connections = 2).await;
+    let server = TestServer::start_with(false, |c| {
+        c.max_connections = 2;
+        c.reserved_connections = 1;
+    })
+    .await;
     let mut a = server.unix_client().await;
     let mut b = server.unix_client().await;
     result(&a.request(json!({"id": 1, "cmd": "status"})).await);
     result(&b.request(json!({"id": 1, "cmd": "status"})).await);
+    // The third gets the reserved slot: the stop path only.
+    let mut stopper = server.unix_client().await;
+    result(&stopper.request(json!({"id": 1, "cmd": "status"})).await);
+    let refused = stopper.request(json!({"id": 2, "cmd": "enable"})).await;
+    assert_eq!(error_code(&refused), "busy");
+    assert!(
+        refused["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("only stop, estop, status"),
+        "{refused}"
+    );
+    result(&stopper.request(json!({"id": 3, "cmd": "estop"})).await);
+    assert!(server.controller.commands().contains(&Command::Estop));
+    assert!(!server.controller.commands().contains(&Command::Enable));
     let mut c = server.unix_client().await;
     let msg = c.next_message().await.expect("busy reply");
     assert_eq!(error_code(&msg), "busy");
@@ -181,6 +208,7 @@ async fn connections_beyond_the_limit_get_busy_and_the_others_keep_working() {
         "busy connection must be closed"
     );
     drop(a);
+    drop(stopper);
     // The slot frees once the server sees the disconnect.
     let mut ok = false;
     for _ in 0..100 {

@@ -33,10 +33,29 @@ pub struct ServerConfig {
     /// Highest `subscribe.rate_hz` a client may ask for.
     #[serde(default = "default_max_subscribe_hz")]
     pub max_subscribe_hz: f64,
-    /// Simultaneous connections over both transports; further clients get a `busy` error.
+    /// Simultaneous connections over both transports with the full command set.
     #[serde(default = "default_max_connections")]
     pub max_connections: usize,
+    /// Connections accepted beyond `max_connections` for `stop`, `estop`, `status`, `auth` and
+    /// `ack_recording` only, closed after [`RESERVED_IDLE_TIMEOUT_MS`] without a request, so
+    /// that idle clients holding every general slot cannot lock out a stop. Further clients get
+    /// a `busy` error.
+    #[serde(default = "default_reserved_connections")]
+    pub reserved_connections: usize,
+    /// A connection that sends no complete request line for this long is closed (after an
+    /// `{"event":"idle_timeout"}`); subscribed and jogging connections are exempt.
+    #[serde(default = "default_idle_timeout_ms")]
+    pub idle_timeout_ms: u64,
 }
+
+/// Idle time after which a connection in a reserved slot is closed, milliseconds.
+pub const RESERVED_IDLE_TIMEOUT_MS: u64 = 2_000;
+/// Accepted range of `server.idle_timeout_ms` (1 s to 24 h).
+pub const IDLE_TIMEOUT_RANGE_MS: std::ops::RangeInclusive<u64> = 1_000..=86_400_000;
+/// Accepted range of `server.reserved_connections`.
+pub const RESERVED_CONNECTIONS_RANGE: std::ops::RangeInclusive<usize> = 1..=64;
+/// Accepted range of `server.max_connections`.
+pub const MAX_CONNECTIONS_RANGE: std::ops::RangeInclusive<usize> = 1..=1024;
 
 /// Default Unix socket path, shared with `cannula ctl`.
 pub const DEFAULT_SOCKET_PATH: &str = "/run/cannula/cannula.sock";
@@ -59,6 +78,12 @@ fn default_max_subscribe_hz() -> f64 {
 fn default_max_connections() -> usize {
     16
 }
+fn default_reserved_connections() -> usize {
+    4
+}
+fn default_idle_timeout_ms() -> u64 {
+    60_000
+}
 
 impl Default for ServerConfig {
     fn default() -> Self {
@@ -71,6 +96,8 @@ impl Default for ServerConfig {
             jog_timeout_ms: default_jog_timeout_ms(),
             max_subscribe_hz: default_max_subscribe_hz(),
             max_connections: default_max_connections(),
+            reserved_connections: default_reserved_connections(),
+            idle_timeout_ms: default_idle_timeout_ms(),
         }
     }
 }
@@ -144,8 +171,29 @@ impl ServerConfig {
                 format!("{} is outside (0, 1000]", self.max_subscribe_hz),
             );
         }
-        if self.max_connections == 0 {
-            return bad("server.max_connections", "must be at least 1".into());
+        if !MAX_CONNECTIONS_RANGE.contains(&self.max_connections) {
+            return bad(
+                "server.max_connections",
+                format!("{} is outside 1..=1024", self.max_connections),
+            );
+        }
+        if !RESERVED_CONNECTIONS_RANGE.contains(&self.reserved_connections) {
+            return bad(
+                "server.reserved_connections",
+                format!(
+                    "{} is outside 1..=64 (at least one slot stays free for stop and estop)",
+                    self.reserved_connections
+                ),
+            );
+        }
+        if !IDLE_TIMEOUT_RANGE_MS.contains(&self.idle_timeout_ms) {
+            return bad(
+                "server.idle_timeout_ms",
+                format!(
+                    "{} is outside 1000..=86400000 (1 s to 24 h)",
+                    self.idle_timeout_ms
+                ),
+            );
         }
         Ok(())
     }
@@ -250,5 +298,62 @@ mod tests {
             ..ServerConfig::default()
         };
         assert_eq!(key_of(c.validate()), "server.jog_timeout_ms");
+    }
+
+    #[test]
+    fn connection_limits_and_idle_timeout_have_named_ranges() {
+        for (idle, ok) in [
+            (0, false),
+            (999, false),
+            (1_000, true),
+            (86_400_000, true),
+            (86_400_001, false),
+            (u64::MAX, false),
+        ] {
+            let c = ServerConfig {
+                idle_timeout_ms: idle,
+                ..ServerConfig::default()
+            };
+            match c.validate() {
+                Ok(()) => assert!(ok, "{idle} accepted"),
+                Err(ServerError::Config { key, reason }) => {
+                    assert!(!ok, "{idle} refused: {reason}");
+                    assert_eq!(key, "server.idle_timeout_ms");
+                    assert!(reason.contains("1000..=86400000"), "{reason}");
+                }
+                Err(e) => panic!("{e}"),
+            }
+        }
+        for (reserved, ok) in [
+            (0, false),
+            (1, true),
+            (64, true),
+            (65, false),
+            (usize::MAX, false),
+        ] {
+            let c = ServerConfig {
+                reserved_connections: reserved,
+                ..ServerConfig::default()
+            };
+            assert_eq!(
+                c.validate().is_ok(),
+                ok,
+                "reserved_connections = {reserved}"
+            );
+            if !ok {
+                assert_eq!(key_of(c.validate()), "server.reserved_connections");
+            }
+        }
+        for max in [0, 1025, usize::MAX] {
+            let c = ServerConfig {
+                max_connections: max,
+                ..ServerConfig::default()
+            };
+            assert_eq!(key_of(c.validate()), "server.max_connections");
+        }
+        let c: ServerConfig =
+            toml::from_str("idle_timeout_ms = 5000\nreserved_connections = 2\n").unwrap();
+        assert_eq!((c.idle_timeout_ms, c.reserved_connections), (5000, 2));
+        assert!(toml::from_str::<ServerConfig>("idle_timeout_ms = -1\n").is_err());
     }
 }

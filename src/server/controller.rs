@@ -34,6 +34,21 @@ pub trait Controller: Send + Sync + 'static {
     /// Called once for every reply the server sends (requests that could not be parsed too),
     /// so the daemon can record `/cannula/command`. Must not block.
     fn record_exchange(&self, _exchange: &Exchange<'_>) {}
+
+    /// Records a warning event on `/cannula/events` (failed authentication, a bad-line flood)
+    /// from `source`. Must not block.
+    fn record_warning(&self, _source: &'static str, _message: &str) {}
+
+    /// Why the recording of this run has failed (e.g. the disk is full), or `None` while it
+    /// records (or when nothing is recorded). Every reply warns about it until acknowledged.
+    fn recording_failure(&self) -> Option<String> {
+        None
+    }
+
+    /// Whether this run is being recorded at all.
+    fn recording_enabled(&self) -> bool {
+        false
+    }
 }
 
 /// Which connection a command comes from.

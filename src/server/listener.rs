@@ -13,9 +13,9 @@ use tokio::io::AsyncWriteExt;
 use tokio::net::{TcpListener, UnixListener};
 use tokio::sync::{mpsc, watch, Semaphore};
 
-use super::auth::Token;
-use super::config::ServerConfig;
-use super::connection::{serve, Shared};
+use super::auth::{AuthLimiter, Token};
+use super::config::{ServerConfig, RESERVED_IDLE_TIMEOUT_MS};
+use super::connection::{serve, Peer, Shared, Slot};
 use super::controller::{Controller, Origin, Transport};
 use super::protocol::{ErrorCode, ParseLimits, Reply, ReplyError};
 use super::ServerError;
@@ -27,6 +27,7 @@ pub struct Server<C> {
     socket_file: SocketFile,
     tcp: Option<TcpListener>,
     max_connections: usize,
+    reserved_connections: usize,
 }
 
 impl<C: Controller> Server<C> {
@@ -56,6 +57,7 @@ impl<C: Controller> Server<C> {
             socket_file,
             tcp,
             max_connections: config.max_connections,
+            reserved_connections: config.reserved_connections,
         })
     }
 
@@ -71,6 +73,10 @@ impl<C: Controller> Server<C> {
 
     /// Serves until `shutdown` completes, then stops every connection (each stops its jog),
     /// waits for them to finish and removes the socket file.
+    ///
+    /// `max_connections` general slots take any command; when they are all taken, up to
+    /// `reserved_connections` more are accepted for `stop`, `estop` and `status` only (closed
+    /// when idle for [`RESERVED_IDLE_TIMEOUT_MS`]); beyond both, a client gets `busy`.
     pub async fn run(self, shutdown: impl Future<Output = ()>) {
         let Server {
             shared,
@@ -78,11 +84,13 @@ impl<C: Controller> Server<C> {
             socket_file,
             tcp,
             max_connections,
+            reserved_connections,
         } = self;
         let (shutdown_tx, shutdown_rx) = watch::channel(false);
         // Each connection holds a clone; recv() returns None once all of them are gone.
         let (done_tx, mut done_rx) = mpsc::channel::<()>(1);
         let slots = Arc::new(Semaphore::new(max_connections));
+        let reserved = Arc::new(Semaphore::new(reserved_connections));
         let next_connection = AtomicU64::new(1);
         tokio::pin!(shutdown);
 
@@ -101,9 +109,15 @@ impl<C: Controller> Server<C> {
                     continue;
                 }
             };
-            let Ok(permit) = slots.clone().try_acquire_owned() else {
-                tokio::spawn(refuse_busy(accepted, max_connections));
-                continue;
+            let (permit, slot) = match slots.clone().try_acquire_owned() {
+                Ok(p) => (p, Slot::General),
+                Err(_) => match reserved.clone().try_acquire_owned() {
+                    Ok(p) => (p, Slot::Reserved),
+                    Err(_) => {
+                        tokio::spawn(refuse_busy(accepted, max_connections, reserved_connections));
+                        continue;
+                    }
+                },
             };
             let connection = next_connection.fetch_add(1, Ordering::Relaxed);
             let (shared, shutdown_rx, done_tx) =
@@ -123,16 +137,22 @@ impl<C: Controller> Server<C> {
                             connection,
                             transport: Transport::Unix,
                         };
-                        serve(shared, s, origin, shutdown_rx).await
+                        let peer = Peer { ip: None, slot };
+                        serve(shared, s, origin, peer, shutdown_rx).await
                     }
                     Accepted::Tcp(s) => {
                         let _ = s.set_nodelay(true);
-                        tracing::info!(connection, peer = ?s.peer_addr().ok(), "operator connected (tcp)");
+                        let addr = s.peer_addr().ok();
+                        tracing::info!(connection, peer = ?addr, ?slot, "operator connected (tcp)");
                         let origin = Origin {
                             connection,
                             transport: Transport::Tcp,
                         };
-                        serve(shared, s, origin, shutdown_rx).await
+                        let peer = Peer {
+                            ip: addr.map(|a| a.ip()),
+                            slot,
+                        };
+                        serve(shared, s, origin, peer, shutdown_rx).await
                     }
                 }
                 drop(permit);
@@ -168,7 +188,11 @@ where
     let shared = Arc::new(shared_state(config, controller, token));
     // The sender lives until the connection ends, so no shutdown is ever signalled.
     let (_shutdown_tx, shutdown_rx) = watch::channel(false);
-    serve(shared, stream, origin, shutdown_rx).await;
+    let peer = Peer {
+        ip: None,
+        slot: Slot::General,
+    };
+    serve(shared, stream, origin, peer, shutdown_rx).await;
     Ok(())
 }
 
@@ -185,7 +209,14 @@ fn shared_state<C: Controller>(
         controller,
         max_line_bytes: config.max_line_bytes,
         jog_timeout: Duration::from_millis(config.jog_timeout_ms),
+        idle_timeout: Duration::from_millis(config.idle_timeout_ms),
+        reserved_idle_timeout: Duration::from_millis(
+            RESERVED_IDLE_TIMEOUT_MS.min(config.idle_timeout_ms),
+        ),
+        max_connections: config.max_connections,
         token,
+        auth_limiter: AuthLimiter::default(),
+        recording_acknowledged: std::sync::atomic::AtomicBool::new(false),
     }
 }
 
@@ -203,12 +234,16 @@ async fn accept_tcp(
     }
 }
 
-async fn refuse_busy(accepted: Accepted, max: usize) {
+async fn refuse_busy(accepted: Accepted, max: usize, reserved: usize) {
     let line = Reply::err(
         serde_json::Value::Null,
         ReplyError::new(
             ErrorCode::Busy,
-            format!("too many connections (server.max_connections = {max})"),
+            format!(
+                "too many connections (server.max_connections = {max} and all \
+                 server.reserved_connections = {reserved} stop/status slots are taken); to stop \
+                 the robot now send the daemon SIGUSR1 (estop)"
+            ),
         ),
     )
     .to_line();

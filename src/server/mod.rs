@@ -34,6 +34,7 @@
 //! | `subscribe` | optional `rate_hz` (default 10, at most `server.max_subscribe_hz`) | `{"rate_hz":r}` |
 //! | `unsubscribe` | | `{}` |
 //! | `mark` | `text` (non-empty) | `{}` |
+//! | `ack_recording` | | `{"recording_failed":b,"acknowledged":b}` |
 //!
 //! `n` is the number of tubes, innermost first. Unknown fields are refused. Numbers must be
 //! finite. What a controller command returns besides these (e.g. `refused` with the reason) is
@@ -43,7 +44,23 @@
 //! - `{"event":"state", ...the StatusSnapshot fields...}` at the subscribed rate, the first one
 //!   right after the `subscribe` reply;
 //! - `{"event":"jog_stopped","reason":"deadman_timeout"}` when a jog was not renewed in time;
-//! - `{"event":"shutdown"}` just before the server closes the connection.
+//! - `{"event":"shutdown"}` just before the server closes the connection;
+//! - `{"event":"idle_timeout","idle_timeout_ms":n}` before it closes a connection that sent no
+//!   complete line for `server.idle_timeout_ms` (not while subscribed or jogging);
+//! - `{"event":"recording_failed","error":".."}` once, to a subscriber, when the recorder fails.
+//!
+//! **Connection slots**: `server.max_connections` take any command; beyond them
+//! `server.reserved_connections` more take only `stop`, `estop`, `status`, `auth` and
+//! `ack_recording` (others: `busy`) and close after [`RESERVED_IDLE_TIMEOUT_MS`] idle; beyond
+//! both a client gets one `busy` line (naming SIGUSR1, the estop that needs no connection).
+//!
+//! **Recording failure**: while the recorder has failed and nobody sent `ack_recording`, every
+//! reply carries a top-level `"warning"`; `status` and `state` carry
+//! `"recording":{"enabled","ok","error","acknowledged"}` always.
+//!
+//! **Limits**: bad lines per connection: [`BAD_LINE_BURST`], then [`BAD_LINES_PER_S`] (reading
+//! pauses beyond it). Recorded request and reply texts: at most [`RECORDED_LINE_BYTES`]; a line
+//! holding the token or an `auth` command (parsed or not) is recorded redacted.
 //!
 //! **Jog deadman**: a `jog` must be renewed (sent again, with the same or new velocities) within
 //! `server.jog_timeout_ms` (200 ms) of the previous one, or the server sends
@@ -53,7 +70,9 @@
 //!
 //! **TCP**: loopback only; every request before a successful `auth` gets `auth_required`, a
 //! wrong token `auth_failed` (and the connection is unauthenticated again); both keep the
-//! connection open. The token is compared in constant time.
+//! connection open. The token is compared in constant time. After the n-th failure in a row from
+//! a peer address, its next attempt is checked only [`AUTH_BACKOFF_START`] x 2^(n-1) later (at
+//! most [`AUTH_BACKOFF_MAX`]); each checked failure is recorded as a warning event.
 //!
 //! **Status** (`status` result and `state` events): `cycle`, `time_s`, `mode` (`disabled`,
 //! `hold`, `homing`, `move_tip`, `move_joints`, `jog`, `fault`), `enabled`, `homed`, `motion`
@@ -83,8 +102,9 @@ pub mod testing;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-pub use auth::{Token, MIN_TOKEN_BYTES};
-pub use config::{ServerConfig, DEFAULT_SOCKET_PATH};
+pub use auth::{Token, AUTH_BACKOFF_MAX, AUTH_BACKOFF_START, MIN_TOKEN_BYTES};
+pub use config::{ServerConfig, DEFAULT_SOCKET_PATH, RESERVED_IDLE_TIMEOUT_MS};
+pub use connection::{BAD_LINES_PER_S, BAD_LINE_BURST, RECORDED_LINE_BYTES};
 pub use controller::{
     ActiveMotion, Command, Controller, Exchange, FinishedMotion, Jog, JogStopReason, Joints, Mode,
     MotionKind, MotionOutcome, MoveJoints, MoveTip, Origin, Outcome, StatusSnapshot, TipPose,

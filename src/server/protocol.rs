@@ -98,6 +98,10 @@ pub struct Reply {
     /// The error, when not `ok`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<ReplyError>,
+    /// Something the operator must know whatever they asked (the recording has failed), on
+    /// every reply until acknowledged with `ack_recording`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warning: Option<String>,
 }
 
 impl Reply {
@@ -108,6 +112,7 @@ impl Reply {
             ok: true,
             result: Some(result),
             error: None,
+            warning: None,
         }
     }
     /// An error reply.
@@ -117,6 +122,7 @@ impl Reply {
             ok: false,
             result: None,
             error: Some(error),
+            warning: None,
         }
     }
     /// The line to send, with its newline.
@@ -147,6 +153,8 @@ pub enum Request {
     },
     /// `unsubscribe`: stop the stream.
     Unsubscribe,
+    /// `ack_recording`: the operator has seen that the recording failed; replies stop warning.
+    AckRecording,
     /// A command for the controller.
     Command(Command),
 }
@@ -170,6 +178,7 @@ pub const COMMAND_NAMES: &[&str] = &[
     "subscribe",
     "unsubscribe",
     "mark",
+    "ack_recording",
 ];
 
 /// A request that failed to parse: the id to echo (`null` if unknown) and the error.
@@ -282,6 +291,7 @@ fn parse_command(
         "estop" => no_fields("estop", map, Request::Command(Command::Estop)),
         "reset_fault" => no_fields("reset_fault", map, Request::Command(Command::ResetFault)),
         "unsubscribe" => no_fields("unsubscribe", map, Request::Unsubscribe),
+        "ack_recording" => no_fields("ack_recording", map, Request::AckRecording),
         "auth" => {
             let mut f = Fields::new("auth", map, &["token"])?;
             let token = f.required("token", Fields::string)?;

@@ -51,6 +51,12 @@ impl TestServer {
         let socket = dir.path().join("cannula.sock");
         let token_file = dir.path().join("token");
         std::fs::write(&token_file, format!("{TOKEN}\n")).unwrap();
+        // The server refuses a token file that group or others may read.
+        std::fs::set_permissions(
+            &token_file,
+            std::os::unix::fs::PermissionsExt::from_mode(0o600),
+        )
+        .unwrap();
         let mut config = ServerConfig::with_socket(&socket);
         if tcp {
             config.tcp_listen = Some("127.0.0.1:0".into());
