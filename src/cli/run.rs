@@ -83,6 +83,26 @@ async fn shutdown_signal() {
     }
 }
 
+/// Exit status of `cannula run` when the run itself ended cleanly (drives stopped and disabled)
+/// but its recording is incomplete: the recorder failed (e.g. the disk filled).
+pub const EXIT_RECORDING_INCOMPLETE: i32 = 3;
+
+/// SIGUSR1 is an emergency stop that needs no free operator connection: `kill -USR1 <pid>`
+/// quick-stops every drive, like `cannula ctl estop`.
+async fn estop_on_sigusr1(handle: LoopHandle) {
+    use tokio::signal::unix::{signal, SignalKind};
+    let Ok(mut usr1) = signal(SignalKind::user_defined1()) else {
+        tracing::error!("cannot install the SIGUSR1 (estop) handler");
+        return;
+    };
+    while usr1.recv().await.is_some() {
+        tracing::warn!("SIGUSR1: emergency stop");
+        if let Err(e) = handle.execute(OPERATOR, Command::Estop).await {
+            tracing::error!("SIGUSR1 estop refused: {}", e.message);
+        }
+    }
+}
+
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let (mut config, text, warnings) = load(&args.config)?;
     if let Some(socket) = args.socket {
@@ -99,11 +119,12 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         realtime: !args.no_realtime,
         warnings,
     };
-    runtime()?.block_on(async move {
+    let recording_error = runtime()?.block_on(async move {
         let daemon = start(options).await?;
         if let Some(path) = daemon.recording_path() {
             tracing::info!("recording to {}", path.display());
         }
+        let estop_signal = tokio::spawn(estop_on_sigusr1(daemon.handle()));
         let server = Server::bind(&config.server, Arc::new(daemon.handle()))
             .await
             .context("starting the operator interface")?;
@@ -112,10 +133,19 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
             "ready: the drives are enabled and holding; send commands with `cannula ctl`"
         );
         server.run(shutdown_signal()).await;
+        estop_signal.abort();
         let report = daemon.shutdown().await?;
         print_report(&report);
-        Ok(())
-    })
+        anyhow::Ok(report.recording_error)
+    })?;
+    if let Some(e) = recording_error {
+        eprintln!(
+            "error: the run ended (drives stopped and disabled) but its recording is incomplete: \
+             {e}; exit status {EXIT_RECORDING_INCOMPLETE}"
+        );
+        std::process::exit(EXIT_RECORDING_INCOMPLETE);
+    }
+    Ok(())
 }
 
 fn ms(ns: u64) -> String {
@@ -159,6 +189,9 @@ pub(crate) fn print_report(report: &RunReport) {
             st.event_dropped,
             st.async_dropped
         );
+    }
+    if let Some(e) = &report.recording_error {
+        println!("recording: INCOMPLETE, the recorder failed: {e}");
     }
     for w in &report.realtime_warnings {
         println!("warning: {w}");
@@ -239,6 +272,9 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         }
         let report = daemon.shutdown().await?;
         print_report(&report);
+        if let Some(e) = &report.recording_error {
+            anyhow::bail!("the demo's recording is incomplete: {e}");
+        }
         let results = tour?;
         let worst = results.iter().map(|r| r.1).fold(0.0, f64::max);
         println!(

@@ -48,6 +48,9 @@ pub struct DaemonOptions {
 pub struct RunReport {
     pub timing: CycleTiming,
     pub recording: Option<RecordingSummary>,
+    /// Why the recording is incomplete (the recorder failed during the run or at its end);
+    /// the drives were still stopped and disabled.
+    pub recording_error: Option<String>,
     pub realtime_warnings: Vec<String>,
 }
 
@@ -304,17 +307,19 @@ impl Daemon {
                 tracing::warn!("stopping the simulated drives: {e}");
             }
         }
-        let recording = match self.recorder.take() {
-            Some(rec) => Some(
-                tokio::task::spawn_blocking(move || rec.finish())
-                    .await?
-                    .context("finishing the recording")?,
-            ),
-            None => None,
+        // A failed recorder must not stop the shutdown: the report says the recording is
+        // incomplete instead.
+        let (recording, recording_error) = match self.recorder.take() {
+            Some(rec) => match tokio::task::spawn_blocking(move || rec.finish()).await? {
+                Ok(summary) => (Some(summary), None),
+                Err(e) => (None, Some(format!("{e}"))),
+            },
+            None => (None, None),
         };
         Ok(RunReport {
             timing,
             recording,
+            recording_error,
             realtime_warnings: std::mem::take(&mut self.realtime_warnings),
         })
     }

@@ -423,6 +423,20 @@ impl Controller for LoopHandle {
             let _ = rec.command(request, reply);
         }
     }
+
+    fn record_warning(&self, source: &'static str, message: &str) {
+        if let Some(rec) = &self.shared.recorder {
+            let _ = rec.event(LogLevel::Warning, source, message);
+        }
+    }
+
+    fn recording_failure(&self) -> Option<String> {
+        self.shared.recorder.as_ref()?.failure().map(str::to_owned)
+    }
+
+    fn recording_enabled(&self) -> bool {
+        self.shared.recorder.is_some()
+    }
 }
 
 fn tip_pose(p: &Vector3<f64>, r: &nalgebra::UnitQuaternion<f64>) -> Option<TipPose> {
