@@ -15,6 +15,14 @@ use serde_json::{json, Value};
 
 use crate::server::{MotionOutcome, Reply, StatusSnapshot, DEFAULT_SOCKET_PATH};
 
+/// `println!` that reports a closed stdout (`cannula ctl watch | head -1`) as
+/// [`CtlError::StdoutClosed`] instead of panicking; the caller returns it with `?`.
+macro_rules! outln {
+    ($($arg:tt)*) => {
+        writeln!(std::io::stdout().lock(), $($arg)*).map_err(CtlError::stdout)
+    };
+}
+
 /// `cannula ctl` arguments.
 #[derive(Debug, clap::Args)]
 pub struct CtlArgs {
@@ -106,6 +114,8 @@ pub enum CtlCommand {
     Estop,
     /// Clear a fault whose cause is gone.
     ResetFault,
+    /// Acknowledge that the recording has failed (stops the warning on every reply).
+    AckRecording,
     /// Put a note in the recording.
     Mark {
         /// The note (words are joined with spaces).
@@ -195,11 +205,28 @@ pub enum CtlError {
     /// Bad command-line values.
     #[error("{0}")]
     Usage(String),
+    /// Whoever read our standard output has gone (`| head -1`): not a failure.
+    #[error("standard output closed")]
+    StdoutClosed,
+}
+
+impl CtlError {
+    fn stdout(e: std::io::Error) -> CtlError {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            CtlError::StdoutClosed
+        } else {
+            CtlError::Io(e)
+        }
+    }
 }
 
 /// Runs `cannula ctl`.
 pub fn run(args: CtlArgs) -> anyhow::Result<()> {
-    run_ctl(args).map_err(anyhow::Error::from)
+    match run_ctl(args) {
+        // A reader that goes away (`watch | head -1`) is normal: exit quietly with status 0.
+        Err(CtlError::StdoutClosed) => Ok(()),
+        other => other.map_err(anyhow::Error::from),
+    }
 }
 
 fn run_ctl(args: CtlArgs) -> Result<(), CtlError> {
@@ -213,7 +240,7 @@ fn run_ctl(args: CtlArgs) -> Result<(), CtlError> {
     let json_out = args.json;
     let simple = |conn: &mut Connection, cmd: &str| -> Result<(), CtlError> {
         let reply = conn.request(json!({ "cmd": cmd }))?;
-        print_reply(json_out, &reply, |_| "ok".to_string());
+        print_reply(json_out, &reply, |_| "ok".to_string())?;
         Ok(())
     };
     match args.command {
@@ -221,10 +248,14 @@ fn run_ctl(args: CtlArgs) -> Result<(), CtlError> {
             let reply = conn.request(json!({"cmd": "status"}))?;
             print_reply(json_out, &reply, |r| {
                 match serde_json::from_value::<StatusSnapshot>(r.clone()) {
-                    Ok(s) => format_status(&s),
+                    Ok(s) => {
+                        let mut text = format_status(&s);
+                        text.push_str(&format_recording(&r["recording"]));
+                        text
+                    }
                     Err(_) => r.to_string(),
                 }
-            });
+            })?;
             Ok(())
         }
         CtlCommand::Enable => simple(&mut conn, "enable"),
@@ -232,9 +263,20 @@ fn run_ctl(args: CtlArgs) -> Result<(), CtlError> {
         CtlCommand::Stop => simple(&mut conn, "stop"),
         CtlCommand::Estop => simple(&mut conn, "estop"),
         CtlCommand::ResetFault => simple(&mut conn, "reset_fault"),
+        CtlCommand::AckRecording => {
+            let reply = conn.request(json!({"cmd": "ack_recording"}))?;
+            print_reply(json_out, &reply, |r| {
+                if r["recording_failed"] == true {
+                    "acknowledged: the recording has failed".into()
+                } else {
+                    "the recording has not failed; nothing to acknowledge".into()
+                }
+            })?;
+            Ok(())
+        }
         CtlCommand::Mark { text } => {
             let reply = conn.request(json!({"cmd": "mark", "text": text.join(" ")}))?;
-            print_reply(json_out, &reply, |_| "marked".to_string());
+            print_reply(json_out, &reply, |_| "marked".to_string())?;
             Ok(())
         }
         CtlCommand::Home(wait) => motion(&mut conn, json_out, json!({"cmd": "home"}), wait),
@@ -306,7 +348,7 @@ fn motion(
     print_reply(json_out, &reply, |_| match id {
         Some(id) => format!("motion {id} started"),
         None => "ok".into(),
-    });
+    })?;
     if !wait.wait {
         return Ok(());
     }
@@ -332,12 +374,12 @@ fn motion(
             continue;
         };
         if json_out {
-            println!("{}", line.trim_end());
+            outln!("{}", line.trim_end())?;
         }
         return match last.outcome {
             MotionOutcome::Completed => {
                 if !json_out {
-                    println!("motion {id} completed");
+                    outln!("motion {id} completed")?;
                 }
                 Ok(())
             }
@@ -370,16 +412,16 @@ fn jog(
     let first = conn.request(request.clone())?;
     print_reply(json_out, &first, |r| {
         format!("jogging (motion {})", r["motion_id"])
-    });
+    })?;
     while Instant::now() < end {
         std::thread::sleep(RENEW.min(end.saturating_duration_since(Instant::now())));
         let reply = conn.request(request.clone())?;
         if json_out {
-            print_reply(json_out, &reply, |_| String::new());
+            print_reply(json_out, &reply, |_| String::new())?;
         }
     }
     let reply = conn.request(json!({"cmd": "stop"}))?;
-    print_reply(json_out, &reply, |_| "stopped".into());
+    print_reply(json_out, &reply, |_| "stopped".into())?;
     Ok(())
 }
 
@@ -399,16 +441,16 @@ fn watch(
             seen += 1;
         }
         if json_out {
-            println!("{}", line.trim_end());
+            outln!("{}", line.trim_end())?;
         } else if is_state {
             match serde_json::from_value::<StatusSnapshot>(event) {
-                Ok(s) => println!("{}", format_state_line(&s)),
-                Err(_) => println!("{}", line.trim_end()),
+                Ok(s) => outln!("{}", format_state_line(&s))?,
+                Err(_) => outln!("{}", line.trim_end())?,
             }
         } else {
-            println!("{}", line.trim_end());
+            outln!("{}", line.trim_end())?;
         }
-        std::io::stdout().flush()?;
+        std::io::stdout().flush().map_err(CtlError::stdout)?;
     }
     Ok(())
 }
@@ -430,8 +472,15 @@ fn raw(conn: Connection) -> Result<(), CtlError> {
             match reader.read_line(&mut line) {
                 Ok(0) | Err(_) => break,
                 Ok(_) => {
-                    print!("{line}");
-                    let _ = std::io::stdout().flush();
+                    let mut out = std::io::stdout().lock();
+                    if out
+                        .write_all(line.as_bytes())
+                        .and_then(|()| out.flush())
+                        .is_err()
+                    {
+                        break; // stdout closed: nobody reads the replies any more
+                    }
+                    drop(out);
                     if let Ok(v) = serde_json::from_str::<Value>(&line) {
                         if let Some(ok) = v.get("ok").and_then(Value::as_bool) {
                             let _ = tx.send(ok);
@@ -482,6 +531,8 @@ struct Connection {
     timeout: Duration,
     next_id: u64,
     json_out: bool,
+    /// The daemon's reply warning (a failed recording) was shown already.
+    warned: bool,
 }
 
 impl Connection {
@@ -504,6 +555,7 @@ impl Connection {
                     timeout,
                     next_id: 1,
                     json_out: args.json,
+                    warned: false,
                 }
             }
             None => {
@@ -522,6 +574,7 @@ impl Connection {
                     timeout,
                     next_id: 1,
                     json_out: args.json,
+                    warned: false,
                 }
             }
         };
@@ -546,8 +599,16 @@ impl Connection {
         let cmd = request["cmd"].as_str().unwrap_or("?").to_string();
         let mut line = request.to_string();
         line.push('\n');
-        self.writer.write_all(line.as_bytes())?;
-        self.writer.flush()?;
+        if let Err(e) = self
+            .writer
+            .write_all(line.as_bytes())
+            .and_then(|()| self.writer.flush())
+        {
+            // The daemon may have answered and closed before reading (`busy`): show that.
+            return Err(self
+                .refusal_after_write_error(&cmd)
+                .unwrap_or(CtlError::Io(e)));
+        }
         let deadline = Instant::now() + self.timeout;
         loop {
             let remaining = deadline.saturating_duration_since(Instant::now());
@@ -563,12 +624,15 @@ impl Connection {
             }
             let reply: Reply =
                 serde_json::from_value(value).map_err(|_| CtlError::Protocol(text.clone()))?;
-            if reply.id != json!(id) {
+            // A null id answers a line the daemon could not read (or `busy` before reading):
+            // one request is in flight, so it is this one's.
+            if reply.id != json!(id) && !(reply.id.is_null() && reply.error.is_some()) {
                 continue;
             }
+            self.show_warning(&reply);
             if let Some(error) = &reply.error {
                 if self.json_out {
-                    println!("{}", text.trim_end());
+                    outln!("{}", text.trim_end())?;
                 }
                 let code = serde_json::to_value(error.code)
                     .ok()
@@ -582,6 +646,32 @@ impl Connection {
             }
             return Ok(reply);
         }
+    }
+
+    /// Shows the daemon's reply warning on stderr, once per `cannula ctl` run.
+    fn show_warning(&mut self, reply: &Reply) {
+        if let (false, Some(w)) = (self.warned, &reply.warning) {
+            self.warned = true;
+            eprintln!("warning: {w}");
+        }
+    }
+
+    /// After a failed write: the daemon's error reply if it sent one before closing.
+    fn refusal_after_write_error(&mut self, cmd: &str) -> Option<CtlError> {
+        let (text, value) = self.next_event(Duration::from_millis(500), cmd).ok()?;
+        let reply: Reply = serde_json::from_value(value).ok()?;
+        let error = reply.error?;
+        if self.json_out {
+            let _ = outln!("{}", text.trim_end());
+        }
+        Some(CtlError::Reply {
+            cmd: cmd.to_string(),
+            code: serde_json::to_value(error.code)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default(),
+            message: error.message,
+        })
     }
 
     /// The next line from the daemon as text and JSON, waiting at most `timeout`.
@@ -612,14 +702,39 @@ impl Connection {
 }
 
 /// Prints a success reply: raw with `--json`, else `human(result)` (skipped when empty).
-fn print_reply(json_out: bool, reply: &Reply, human: impl FnOnce(&Value) -> String) {
+fn print_reply(
+    json_out: bool,
+    reply: &Reply,
+    human: impl FnOnce(&Value) -> String,
+) -> Result<(), CtlError> {
     if json_out {
-        println!("{}", serde_json::to_string(reply).unwrap_or_default());
+        outln!("{}", serde_json::to_string(reply).unwrap_or_default())?;
     } else {
         let text = human(reply.result.as_ref().unwrap_or(&Value::Null));
         if !text.is_empty() {
-            println!("{text}");
+            outln!("{text}")?;
         }
+    }
+    Ok(())
+}
+
+/// The `recording` line of `cannula ctl status` (from the daemon's `recording` field).
+fn format_recording(recording: &Value) -> String {
+    if recording.get("enabled") == Some(&Value::Bool(false)) {
+        return "\nrecording   off".into();
+    }
+    match recording.get("ok").and_then(Value::as_bool) {
+        Some(true) => "\nrecording   ok".into(),
+        Some(false) => format!(
+            "\nrecording   FAILED: {} ({})",
+            recording["error"].as_str().unwrap_or("unknown error"),
+            if recording["acknowledged"] == true {
+                "acknowledged"
+            } else {
+                "not acknowledged: `cannula ctl ack-recording`"
+            }
+        ),
+        None => String::new(),
     }
 }
 
