@@ -736,11 +736,12 @@ mod tests {
     fn bad_line_budget_allows_the_burst_then_the_rate() {
         let t0 = Instant::now();
         let mut b = BadLineBudget::new(t0);
-        let mut allowed = 0;
+        // The 20th line of a burst is still handled, and pauses reading after it.
+        let mut handled = 1;
         while b.spend(t0).is_none() {
-            allowed += 1;
+            handled += 1;
         }
-        assert_eq!(allowed as f64, BAD_LINE_BURST - 2.0);
+        assert_eq!(handled as f64, BAD_LINE_BURST);
         // Throttled until one full line of budget is back.
         let until = b.spend(t0).unwrap();
         assert!(until > t0 && until <= t0 + Duration::from_secs_f64(3.0 / BAD_LINES_PER_S));
