@@ -7,6 +7,7 @@ pub mod cycle;
 pub mod daemon;
 pub mod handle;
 pub mod joint_move;
+pub mod master_lock;
 pub mod rt;
 pub mod safety;
 pub mod tip_path;
