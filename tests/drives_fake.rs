@@ -278,3 +278,48 @@ fn quick_stop_sends_0x02_and_leaves_the_drive_stopped() {
     script.stop.store(true, Ordering::Relaxed);
     handle.join().unwrap();
 }
+
+/// A drive that faults during bring-up (here at the first SYNC, while it is being enabled) is
+/// an error naming it and its EMCY, and the master never sends it a fault reset (controlword
+/// bit 7): resetting it on the way to operation enabled would hide why it faulted.
+#[test]
+fn a_fault_during_bring_up_is_an_error_and_never_reset() {
+    let bus = InprocBus::new("fake-bringup-fault");
+    let slaves = bus.endpoint();
+    let mut spy = bus.endpoint_with_capacity(100_000);
+    let script = Arc::new(Script::default());
+    *script.fault_node.lock().unwrap() = 2;
+    let handle = spawn_slaves(slaves, vec![1, 2], script.clone());
+
+    let mut net = DriveNetwork::new(Box::new(bus), config(&[1, 2])).unwrap();
+    let err = net.bring_up().unwrap_err();
+    match &err {
+        DrivesError::FaultDuringBringUp {
+            node: 2,
+            emcy: Some(0x8611),
+            ..
+        } => {}
+        other => panic!("expected node 2's fault during bring-up, got {other:?}"),
+    }
+    let text = err.to_string();
+    assert!(
+        text.contains("node 2") && text.contains("0x8611") && text.contains("not reset"),
+        "{text}"
+    );
+    assert_ne!(net.phase(), Phase::Running);
+
+    let mut resets = 0;
+    let mut rpdos_to_2 = 0;
+    while let Ok(Some(rx)) = spy.try_recv() {
+        if rx.frame.id() == 0x202 {
+            rpdos_to_2 += 1;
+            if CspCommand::decode(&rx.frame).unwrap().controlword & 0x80 != 0 {
+                resets += 1;
+            }
+        }
+    }
+    assert!(rpdos_to_2 > 0, "node 2 was being enabled when it faulted");
+    assert_eq!(resets, 0, "the master sent node 2 a fault reset");
+    script.stop.store(true, Ordering::Relaxed);
+    handle.join().unwrap();
+}

@@ -77,6 +77,34 @@ pub enum DrivesError {
     },
     #[error("drive network: node {node} is not part of this network")]
     UnknownNode { node: u8 },
+    #[error(
+        "drive network: node {node} {} during bring-up ({step}); not reset: find the cause, \
+         then power-cycle or reset the drive",
+        match (.emcy, .statusword) {
+            (Some(code), _) => format!(
+                "sent EMCY 0x{code:04X} ({})",
+                crate::canopen::emcy::error_code_name(*code)
+            ),
+            (None, Some(sw)) => format!("is in fault (statusword 0x{sw:04X})"),
+            (None, None) => "is in fault".to_string(),
+        }
+    )]
+    FaultDuringBringUp {
+        node: u8,
+        step: &'static str,
+        emcy: Option<u16>,
+        statusword: Option<u16>,
+    },
+    #[error(
+        "drive network: another master is active on this bus: it sent {what} (COB-ID 0x{cob_id:03X}) \
+         within {window:?} of listening, before any frame of ours; stop it first (the drives \
+         were not touched)"
+    )]
+    OtherMaster {
+        cob_id: u16,
+        what: &'static str,
+        window: Duration,
+    },
     #[error("drive network: {operation} needs phase {needed:?}, the network is {actual:?}")]
     WrongPhase {
         operation: &'static str,

@@ -124,6 +124,8 @@ pub struct DriveNetwork {
     events: Vec<DriveEvent>,
     events_dropped: u64,
     phase: Phase,
+    /// Drives whose master-heartbeat consumer the last shutdown could not release.
+    consumers_left_armed: Vec<u8>,
 }
 
 fn bus_error(action: &'static str) -> impl FnOnce(crate::can::CanError) -> DrivesError {
@@ -195,7 +197,7 @@ impl DriveNetwork {
                 node,
                 sdo: SdoClient::new(node, config.sdo_timeout),
                 sdo_done: None,
-                driver: state_driver(node.get(), config.transition_timeout),
+                driver: state_driver(node.get(), config.transition_timeout, FAULT_RESETS),
                 driver_error: None,
                 enable: false,
                 booted: false,
@@ -223,6 +225,7 @@ impl DriveNetwork {
             events: Vec::with_capacity(EVENT_CAPACITY),
             events_dropped: 0,
             phase: Phase::Unconfigured,
+            consumers_left_armed: Vec::new(),
         })
     }
 
@@ -604,7 +607,7 @@ impl DriveNetwork {
         let slot = self.slot(node)?;
         let timeout = self.config.transition_timeout;
         let d = &mut self.drives[slot];
-        d.driver = state_driver(node, timeout);
+        d.driver = state_driver(node, timeout, FAULT_RESETS);
         d.driver_error = None;
         d.enable = true;
         // Step the new driver on the latest statusword at the next transmit: without a step it
@@ -817,7 +820,78 @@ impl DriveNetwork {
         if let Some(producer) = &mut self.master_heartbeat {
             producer.restart(now);
         }
+        // What arrived until every drive booted belongs to their life before the NMT reset (an
+        // EMCY sent while the reset was on its way); from here on, a fault is bring-up's.
+        self.events.clear();
         self.phase = Phase::PreOperational;
+        Ok(())
+    }
+
+    /// Listens for `window` without sending anything: another master's frame (NMT, SYNC, TIME,
+    /// an RPDO, an SDO request, or the heartbeat of our master node id) means the bus already
+    /// has a master, which bring-up's NMT reset would knock out of operation. Call it before
+    /// [`bring_up`](Self::bring_up). It catches a master on another machine that runs a cycle
+    /// or a heartbeat faster than `window`; one on this machine is refused earlier by its lock.
+    pub fn listen_for_master(&mut self, window: Duration) -> Result<(), DrivesError> {
+        let master_node = self.config.master_heartbeat.map(|m| m.node.get());
+        let deadline = Instant::now() + window;
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(());
+            }
+            let wait = (deadline - now).min(Duration::from_millis(5));
+            match self.bus.recv_timeout(wait) {
+                Ok(Some(received)) => {
+                    let cob_id = received.frame.id();
+                    if let Some(what) = master_frame(cob_id, master_node) {
+                        return Err(DrivesError::OtherMaster {
+                            cob_id,
+                            what,
+                            window,
+                        });
+                    }
+                }
+                Ok(None) => {}
+                Err(e) if e.is_recoverable() => {}
+                Err(e) => return Err(bus_error("receive")(e)),
+            }
+        }
+    }
+
+    /// A fault or an EMCY (other than 0x0000, "no error") during bring-up is an error, not
+    /// something to reset on the way to operation enabled: it says something went wrong (a
+    /// drive that missed the master's heartbeat, a wiring fault) and the operator must see it.
+    fn refuse_fault(&self, step: &'static str) -> Result<(), DrivesError> {
+        for event in &self.events {
+            let (node, emcy) = match *event {
+                DriveEvent::Emcy { node, emcy } if emcy.code != 0 => (node, Some(emcy.code)),
+                DriveEvent::Fault { node, .. } => (node, None),
+                _ => continue,
+            };
+            let statusword = self
+                .slot(node)
+                .ok()
+                .and_then(|slot| self.drives[slot].statusword);
+            return Err(DrivesError::FaultDuringBringUp {
+                node,
+                step,
+                emcy,
+                statusword,
+            });
+        }
+        if let Some(d) = self
+            .drives
+            .iter()
+            .find(|d| d.state().is_some_and(State::is_fault))
+        {
+            return Err(DrivesError::FaultDuringBringUp {
+                node: d.node.get(),
+                step,
+                emcy: d.last_emcy.map(|e| e.code).filter(|&c| c != 0),
+                statusword: d.statusword,
+            });
+        }
         Ok(())
     }
 
@@ -902,6 +976,7 @@ impl DriveNetwork {
             d.fresh = true;
             d.actual = actual;
             d.target = actual;
+            self.refuse_fault("SDO configuration in pre-operational")?;
         }
         Ok(())
     }
@@ -936,7 +1011,8 @@ impl DriveNetwork {
         }
         let timeout = self.config.transition_timeout;
         for d in &mut self.drives {
-            d.driver = state_driver(d.node.get(), timeout);
+            // No fault resets: a fault here is an error (`refuse_fault`), never cleared quietly.
+            d.driver = state_driver(d.node.get(), timeout, 0);
             d.driver_error = None;
             d.enable = true;
         }
@@ -944,7 +1020,9 @@ impl DriveNetwork {
         let mut next = started;
         loop {
             let now = Instant::now();
-            self.exchange(now)?;
+            self.receive(now)?;
+            self.refuse_fault("enable")?;
+            self.transmit(now)?;
             for d in &self.drives {
                 if let Some(source) = &d.driver_error {
                     return Err(DrivesError::Cia402 {
@@ -988,8 +1066,40 @@ impl DriveNetwork {
         }
     }
 
+    /// Drives whose master-heartbeat consumer the last [`shutdown`](Self::shutdown) could not
+    /// release (silent, or the SDO write failed): they will report the master's heartbeat lost.
+    pub fn consumers_left_armed(&self) -> &[u8] {
+        &self.consumers_left_armed
+    }
+
+    fn release_heartbeat_consumers(&mut self) {
+        self.consumers_left_armed.clear();
+        if self.config.master_heartbeat.is_none() {
+            return;
+        }
+        for slot in 0..self.drives.len() {
+            let node = self.drives[slot].node;
+            let silent = self.heartbeat.is_lost(node);
+            if silent
+                || self
+                    .sdo_download_step(
+                        node.get(),
+                        0x1016,
+                        1,
+                        &0u32.to_le_bytes(),
+                        "release the master heartbeat consumer at shutdown",
+                    )
+                    .is_err()
+            {
+                self.consumers_left_armed.push(node.get());
+            }
+        }
+    }
+
     /// Orderly stop: disable voltage on every drive (through the cyclic exchange, for at most
-    /// `config.transition_timeout`), then NMT enter pre-operational so PDOs stop. Blocking.
+    /// `config.transition_timeout`), release each drive's watch on the master heartbeat
+    /// (0x1016:1 = 0; the heartbeat goes on meanwhile), then NMT enter pre-operational so PDOs
+    /// stop. Blocking.
     /// Returns the nodes that were still enabled when the time ran out (empty when all stopped).
     pub fn shutdown(&mut self) -> Result<Vec<u8>, DrivesError> {
         let mut still_enabled = Vec::new();
@@ -1019,6 +1129,7 @@ impl DriveNetwork {
                 std::thread::sleep(self.config.cycle);
             }
         }
+        self.release_heartbeat_consumers();
         for i in 0..self.drives.len() {
             let node = self.drives[i].node;
             let preop = NmtRequest::to_node(NmtCommand::EnterPreOperational, node).encode();
@@ -1029,12 +1140,27 @@ impl DriveNetwork {
     }
 }
 
-/// Fault resets (rising edges of bit 7) tried per enable before giving up.
+/// Fault resets (rising edges of bit 7) tried per operator reset before giving up.
 const FAULT_RESETS: u8 = 3;
 
 /// A state driver toward operation enabled.
-fn state_driver(node: u8, timeout: Duration) -> StateDriver {
-    StateDriver::new(node, State::OperationEnabled, timeout).with_fault_resets(FAULT_RESETS)
+fn state_driver(node: u8, timeout: Duration, fault_resets: u8) -> StateDriver {
+    StateDriver::new(node, State::OperationEnabled, timeout).with_fault_resets(fault_resets)
+}
+
+/// What a frame with `cob_id` says about its sender when it is a master's (see
+/// [`DriveNetwork::listen_for_master`]); `None` for a drive's frame.
+fn master_frame(cob_id: u16, master_node: Option<u8>) -> Option<&'static str> {
+    let node = cob_id & 0x7F;
+    match cob_id & !0x7F {
+        _ if cob_id == cob::NMT => Some("an NMT command"),
+        _ if cob_id == cob::SYNC => Some("a SYNC"),
+        0x100 if node == 0 => Some("a TIME stamp"),
+        0x200 | 0x300 | 0x400 | 0x500 if node != 0 => Some("an RPDO"),
+        0x600 if node != 0 => Some("an SDO request"),
+        0x700 if master_node == Some(node as u8) => Some("the master heartbeat"),
+        _ => None,
+    }
 }
 
 /// 0x60C2 (value, power of ten) for a cycle: milliseconds when whole, else 100 µs units.
@@ -1094,6 +1220,47 @@ mod tests {
         // A drive the master stops enabling is sent disable voltage at once.
         net.disable(1).unwrap();
         assert_eq!(net.next_command(0, now).controlword, 0x00);
+    }
+
+    /// Another master's frames are refused before bring-up; drives' own frames are not.
+    #[test]
+    fn listen_for_master_hears_another_masters_sync_and_heartbeat_but_not_drives() {
+        let bus = crate::can::inproc::InprocBus::new("network-listen-for-master");
+        let mut other = bus.endpoint();
+        let node = NodeId::new(1).unwrap();
+        let config = NetworkConfig::new(vec![node], Duration::from_millis(2));
+        let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
+        let window = Duration::from_millis(30);
+        // A drive's heartbeat, TPDO and EMCY: no master.
+        for (id, data) in [
+            (0x701, &[0x7F][..]),
+            (0x181, &[0; 8][..]),
+            (0x081, &[0; 8][..]),
+        ] {
+            other.send(&Frame::new(id, data).unwrap()).unwrap();
+        }
+        net.listen_for_master(window).unwrap();
+        for (id, data, what) in [
+            (0x080, &[][..], "a SYNC"),
+            (0x000, &[0x81, 0][..], "an NMT command"),
+            (0x201, &[0; 6][..], "an RPDO"),
+            (
+                0x601,
+                &[0x40, 0x41, 0x60, 0, 0, 0, 0, 0][..],
+                "an SDO request",
+            ),
+            (0x77F, &[0x05][..], "the master heartbeat"),
+        ] {
+            other.send(&Frame::new(id, data).unwrap()).unwrap();
+            match net.listen_for_master(window) {
+                Err(DrivesError::OtherMaster {
+                    cob_id, what: w, ..
+                }) => {
+                    assert_eq!((cob_id, w), (id, what))
+                }
+                r => panic!("0x{id:03X}: {r:?}"),
+            }
+        }
     }
 
     /// Found in the HIL guest: a drive's EMCY arrived in a cycle without its TPDO, and the
