@@ -75,12 +75,10 @@ fn bench_loop(args: LoopArgs) -> anyhow::Result<()> {
     let fifo = config.control.fifo_priority;
     let lock = config.control.lock_memory;
     let options = DaemonOptions {
-        config,
-        config_text: text,
         simulate: true,
-        record: true,
         realtime,
         warnings,
+        ..DaemonOptions::new(config, text)
     };
     runtime()?.block_on(async move {
         println!(

@@ -36,6 +36,14 @@ pub struct RunArgs {
     /// Do not ask for SCHED_FIFO and mlockall.
     #[arg(long)]
     pub no_realtime: bool,
+    /// Where the lock files go that keep a second daemon off this bus and socket (default
+    /// /run/cannula, else $XDG_RUNTIME_DIR/cannula, else /tmp/cannula-UID).
+    #[arg(long, env = "CANNULA_RUN_DIR")]
+    pub run_dir: Option<PathBuf>,
+    /// Tests only: stall the start-up this long on the loop thread before bring-up and on the
+    /// starting thread after it (the drives must not miss the master's heartbeat).
+    #[arg(long, hide = true, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=60_000))]
+    pub test_startup_stall_ms: u64,
 }
 
 pub(crate) fn load(path: &PathBuf) -> anyhow::Result<(Config, String, Vec<String>)> {
@@ -91,6 +99,15 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     if let Some(dir) = args.record_dir {
         config.recording.directory = dir;
     }
+    // The operator interface's own settings are refused before anything starts, like the rest
+    // of the configuration; the daemon then takes the socket's and the bus's locks.
+    config
+        .server
+        .validate()
+        .context("the [server] configuration")?;
+    if let (Some(_), Some(path)) = (config.server.tcp_addr()?, &config.server.token_file) {
+        crate::server::Token::from_file(path).context("the [server] token file")?;
+    }
     let options = DaemonOptions {
         config: config.clone(),
         config_text: text,
@@ -98,6 +115,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         record: !args.no_record,
         realtime: !args.no_realtime,
         warnings,
+        run_dir: args.run_dir,
+        operator_socket: Some(config.server.socket_path.clone()),
+        startup_stall: Duration::from_millis(args.test_startup_stall_ms),
     };
     runtime()?.block_on(async move {
         let daemon = start(options).await?;
@@ -222,12 +242,9 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let (mut config, text, warnings) = load(&args.config)?;
     config.recording.directory = args.record_dir;
     let options = DaemonOptions {
-        config,
-        config_text: text,
         simulate: true,
-        record: true,
-        realtime: false,
         warnings,
+        ..DaemonOptions::new(config, text)
     };
     runtime()?.block_on(async move {
         println!("demo: starting the daemon on the built-in simulator (six CiA 402 drives, in-process CAN)");

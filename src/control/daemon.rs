@@ -1,12 +1,20 @@
 //! The controller daemon: from a configuration to a running loop with its operator interface
 //! and recording, and back down again.
 //!
-//! Start-up: the model and the stages from the configuration, the recorder, the bus (or the
-//! built-in simulated drives on an in-process bus), bring-up of every drive (NMT reset, boot-up,
-//! SDO configuration, NMT start, enable, each with a timeout that names the drive and state),
-//! then the loop thread at its fixed rate. Shutdown: stop any motion, disable the drives, stop
-//! the loop, shut the network down, finish the recording.
+//! Start-up, everything that can be refused first: the model and the stages from the
+//! configuration, this machine's locks on the operator socket and the bus
+//! ([`master_lock`](super::master_lock)), the recorder, the bus (or the built-in simulated drives
+//! on an in-process bus), a listen for another master on it, the planner and the loop's rings.
+//! Only then the loop thread: real-time setup, bring-up of every drive (NMT reset, boot-up, SDO
+//! configuration, NMT start, enable, each with a timeout that names the drive and state), and
+//! straight on into the loop at its fixed rate. Bring-up runs on the loop thread so that from the
+//! moment a drive watches the master's heartbeat (0x1016, written during SDO configuration) to
+//! the network's shutdown, one thread produces it, with nothing slow between bring-up and the
+//! first cycle. Shutdown: stop any motion, disable the drives, stop the loop, which shuts the
+//! network down at once (the drives stop watching the heartbeat before it ends), finish the
+//! recording.
 
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -16,6 +24,7 @@ use anyhow::Context;
 use super::config::ControlConfig;
 use super::cycle::{ring_pair, ControlCycle, CycleSetup, CycleTiming};
 use super::handle::{LoopHandle, Planning};
+use super::master_lock::{bus_key, check_socket_free, default_run_dir, socket_key, MasterLock};
 use super::rt::{acquire_realtime, monotonic_ns, PeriodicTimer, RtRequest};
 use super::safety::Safety;
 use super::tip_path::{JointRateLimits, MAX_JOINTS};
@@ -41,6 +50,32 @@ pub struct DaemonOptions {
     pub realtime: bool,
     /// Warnings from loading the configuration, recorded in `/cannula/events`.
     pub warnings: Vec<String>,
+    /// Where the bus and socket lock files go (`None`: [`default_run_dir`]).
+    pub run_dir: Option<PathBuf>,
+    /// The operator socket the caller will serve: locked, and refused when a daemon answers on
+    /// it, before the bus is touched.
+    pub operator_socket: Option<PathBuf>,
+    /// Test knob (`cannula run --test-startup-stall-ms`): stall the start this long twice, on
+    /// the loop thread after its real-time setup (like a slow `mlockall`) and on the starting
+    /// thread after bring-up (a slow hand-over). Neither may let a drive miss the heartbeat.
+    pub startup_stall: Duration,
+}
+
+impl DaemonOptions {
+    /// Options for `config`: record, no real-time, default run directory, no socket to lock.
+    pub fn new(config: Config, config_text: String) -> DaemonOptions {
+        DaemonOptions {
+            config,
+            config_text,
+            simulate: false,
+            record: true,
+            realtime: false,
+            warnings: Vec::new(),
+            run_dir: None,
+            operator_socket: None,
+            startup_stall: Duration::ZERO,
+        }
+    }
 }
 
 /// What a finished run reports.
@@ -55,12 +90,14 @@ pub struct RunReport {
 pub struct Daemon {
     handle: LoopHandle,
     stop: Arc<AtomicBool>,
-    loop_thread: Option<std::thread::JoinHandle<ControlCycle>>,
+    loop_thread: Option<std::thread::JoinHandle<Option<LoopEnd>>>,
     recorder: Option<Recorder>,
     sim: Option<SimHandle>,
     pump: Option<tokio::task::JoinHandle<()>>,
     realtime_warnings: Vec<String>,
     period: Duration,
+    /// Held until the daemon is gone: no second master on this bus, no second daemon on the socket.
+    _locks: Vec<MasterLock>,
 }
 
 /// The stages in loop order, or a clear error when the configuration has none.
@@ -119,6 +156,9 @@ impl Daemon {
             *jerk = acceleration * config.control.jerk_per_s;
         }
 
+        let net_config = network_config(config, &axes)?;
+        let locks = take_locks(&options)?;
+
         let (recorder, mut loop_recorder) = if options.record && config.recording.enabled {
             let mut cfg = RecorderConfig::new(&config.recording.directory);
             cfg.config_toml = options.config_text.clone();
@@ -158,12 +198,17 @@ impl Daemon {
             None => bus,
         };
 
-        let mut network = DriveNetwork::new(bus, network_config(config, &axes)?)
-            .context("configuring the drive network")?;
-        tracing::info!(drives = axes.len(), bus = %network_bus_name(config, options.simulate), "bringing up the drives");
-        network.bring_up().context("bringing up the drives")?;
-        tracing::info!("every drive is in operation enabled (CSP); handing over to the loop");
+        let mut network =
+            DriveNetwork::new(bus, net_config).context("configuring the drive network")?;
+        if !options.simulate {
+            // The lock covers this machine; a master on another one shows itself on the bus.
+            let window = other_master_window(network.config());
+            network
+                .listen_for_master(window)
+                .with_context(|| format!("the CAN bus {}", config.bus.interface))?;
+        }
 
+        // Everything slow happens before bring-up, while no drive watches our heartbeat yet.
         let (loop_rings, handle_rings) = ring_pair();
         let planning = Planning {
             model: model.clone(),
@@ -179,7 +224,6 @@ impl Daemon {
             planning,
             recorder.as_ref().map(|r| r.handle()),
         );
-        let pump = runtime.spawn(pump);
 
         let setup = CycleSetup {
             model,
@@ -197,24 +241,47 @@ impl Daemon {
                 .then_some(config.control.fifo_priority),
             lock_memory: options.realtime && config.control.lock_memory,
         };
-        let (grant_tx, grant_rx) = std::sync::mpsc::channel();
+        let stall = options.startup_stall;
+        let bus_name = network_bus_name(config, options.simulate);
+        let drives = setup.axes.len();
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let thread_stop = stop.clone();
         let loop_thread = std::thread::Builder::new()
             .name("cannula-loop".into())
             .spawn(move || {
                 let grant = acquire_realtime(request);
-                let _ = grant_tx.send(grant.warnings);
-                let start = monotonic_ns();
-                let mut cycle = ControlCycle::new(setup, start);
+                std::thread::sleep(stall);
+                let mut cycle = ControlCycle::new(setup, monotonic_ns());
+                tracing::info!(drives, bus = %bus_name, "bringing up the drives");
+                if let Err(e) = cycle.network_mut().bring_up() {
+                    let _ = ready_tx.send(Err(e));
+                    return None;
+                }
+                // No work between bring-up's last exchange and the loop's first: the drives
+                // watch our heartbeat from here on.
                 let mut timer = PeriodicTimer::new(period);
+                let _ = ready_tx.send(Ok(grant.warnings));
                 while !thread_stop.load(Ordering::Relaxed) {
                     let tick = timer.wait();
                     cycle.run(&tick, monotonic_ns());
                 }
-                cycle
+                // Straight on to the network's shutdown: the heartbeat must not pause while
+                // the drives still watch it.
+                let shutdown = cycle.network_mut().shutdown();
+                Some((cycle, shutdown))
             })
             .context("spawning the control loop thread")?;
-        let realtime_warnings = grant_rx.recv().unwrap_or_default();
+        let realtime_warnings = match ready_rx.recv() {
+            Ok(Ok(warnings)) => warnings,
+            Ok(Err(e)) => {
+                let _ = loop_thread.join();
+                return Err(anyhow::Error::new(e).context("bringing up the drives"));
+            }
+            Err(_) => anyhow::bail!("the control loop thread ended during bring-up"),
+        };
+        tracing::info!("every drive is in operation enabled (CSP); the loop runs");
+        let pump = runtime.spawn(pump);
+        std::thread::sleep(stall);
         for w in &realtime_warnings {
             tracing::warn!("{w}");
             if let Some(rec) = &recorder {
@@ -235,6 +302,7 @@ impl Daemon {
             pump: Some(pump),
             realtime_warnings,
             period,
+            _locks: locks,
         })
     }
 
@@ -280,15 +348,20 @@ impl Daemon {
             .take()
             .expect("the loop runs until shutdown");
         let (timing, mut cycle) = tokio::task::spawn_blocking(move || {
-            let mut cycle = thread
+            let (mut cycle, shutdown) = thread
                 .join()
-                .map_err(|_| anyhow::anyhow!("the control loop thread panicked"))?;
-            match cycle.network_mut().shutdown() {
+                .map_err(|_| anyhow::anyhow!("the control loop thread panicked"))?
+                .context("the control loop never ran")?;
+            match shutdown {
                 Ok(still) if !still.is_empty() => {
                     tracing::warn!(nodes = ?still, "drives still enabled at shutdown")
                 }
                 Ok(_) => {}
                 Err(e) => tracing::warn!("drive network shutdown: {e}"),
+            }
+            let armed = cycle.network_mut().consumers_left_armed();
+            if !armed.is_empty() {
+                tracing::warn!(nodes = ?armed, "drives still watch the master heartbeat (0x1016) after shutdown: they will report it lost");
             }
             anyhow::Ok((cycle.timing().clone(), cycle))
         })
@@ -318,6 +391,39 @@ impl Daemon {
             realtime_warnings: std::mem::take(&mut self.realtime_warnings),
         })
     }
+}
+
+/// What the loop thread hands back: the loop state and how the network's shutdown went.
+type LoopEnd = (ControlCycle, Result<Vec<u8>, crate::drives::DrivesError>);
+
+/// The operator socket's lock and the bus's, each refused with who holds it; a socket a
+/// daemon answers on is refused too (one started before locks existed, or another program).
+fn take_locks(options: &DaemonOptions) -> anyhow::Result<Vec<MasterLock>> {
+    let run_dir = options.run_dir.clone().unwrap_or_else(default_run_dir);
+    let mut locks = Vec::new();
+    if let Some(socket) = &options.operator_socket {
+        let what = format!("the operator socket {}", socket.display());
+        locks.push(MasterLock::acquire(&run_dir, &socket_key(socket), &what)?);
+        check_socket_free(socket).map_err(anyhow::Error::msg)?;
+    }
+    if !options.simulate {
+        let bus = &options.config.bus.interface;
+        if let Some(key) = bus_key(bus) {
+            let what = format!("the CAN bus {bus} (its master on this machine)");
+            locks.push(MasterLock::acquire(&run_dir, &key, &what)?);
+        }
+    }
+    Ok(locks)
+}
+
+/// How long to listen for another master before bring-up: two of its heartbeat periods (or
+/// 200 ms without one) and at least 20 cycles, so one SYNC of a running loop is surely heard.
+fn other_master_window(net: &NetworkConfig) -> Duration {
+    let heartbeat = net
+        .master_heartbeat
+        .map(|m| m.period * 2)
+        .unwrap_or(Duration::from_millis(200));
+    heartbeat.max(net.cycle * 20)
 }
 
 fn network_bus_name(config: &Config, simulate: bool) -> String {

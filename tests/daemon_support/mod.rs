@@ -78,12 +78,9 @@ impl TestDaemon {
             .build()
             .unwrap();
         let options = DaemonOptions {
-            config,
-            config_text: text,
             simulate: true,
             record,
-            realtime: false,
-            warnings: Vec::new(),
+            ..DaemonOptions::new(config, text)
         };
         let daemon = Daemon::start(options, runtime.handle()).expect("daemon starts");
         let handle = daemon.handle();
