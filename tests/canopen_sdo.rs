@@ -448,3 +448,65 @@ proptest::proptest! {
         proptest::prop_assert!(!client.is_busy());
     }
 }
+
+/// Found by the HIL suite on a loaded machine: a drive answered an SDO write after the client's
+/// timeout; the client had aborted, written again and moved on, so the late answers arrived
+/// while the next transfer waited, and it failed with "response names another object". A late
+/// answer for another object is ignored (without extending the deadline); the right one
+/// completes the transfer, and a garbled one for the right object is still an error.
+#[test]
+fn a_late_answer_to_an_earlier_request_is_ignored_not_fatal() {
+    let now = Instant::now();
+    let timeout = Duration::from_millis(50);
+    let mut client = SdoClient::new(node(2), timeout);
+    let mut server = SdoServer::new(node(2));
+    let mut od = od();
+    let earlier = client.download(0x1600, 0, &[0], now).unwrap();
+    let late = server.handle(&earlier, &mut od).unwrap();
+    // The client timed out on it (abort sent) before `late` arrived.
+    assert!(matches!(
+        client.poll(now + timeout),
+        Some(SdoOutcome::Failed { .. })
+    ));
+    let t = now + timeout;
+    client
+        .download(0x1400, 1, &0x0202u32.to_le_bytes(), t)
+        .unwrap();
+    assert_eq!(client.handle(&late, t + Duration::from_millis(40)), None);
+    assert!(client.is_busy(), "still waiting for its own answer");
+    // The deadline still counts from the request, not from the stale answer.
+    assert!(matches!(
+        client.poll(t + timeout),
+        Some(SdoOutcome::Failed {
+            error: SdoError::Timeout { .. },
+            ..
+        })
+    ));
+    let request = client
+        .download(0x1400, 1, &0x0202u32.to_le_bytes(), t + timeout)
+        .unwrap();
+    assert_eq!(client.handle(&late, t + timeout), None);
+    let answer = server.handle(&request, &mut od).unwrap();
+    assert_eq!(
+        client.handle(&answer, t + timeout),
+        Some(SdoOutcome::Downloaded {
+            index: 0x1400,
+            sub: 1
+        })
+    );
+    // An upload answered for another object is ignored too; its own answer completes it.
+    let read = client.upload(0x1400, 1, t + timeout).unwrap();
+    let other = server.handle(&client_request_for(0x1600), &mut od).unwrap();
+    assert_eq!(client.handle(&other, t + timeout), None);
+    let answer = server.handle(&read, &mut od).unwrap();
+    assert!(matches!(
+        client.handle(&answer, t + timeout),
+        Some(SdoOutcome::Uploaded { .. })
+    ));
+}
+
+/// An expedited upload request of `index`:0 to node 2.
+fn client_request_for(index: u16) -> Frame {
+    let [lo, hi] = index.to_le_bytes();
+    f(0x602, &[0x40, lo, hi, 0, 0, 0, 0, 0])
+}

@@ -331,6 +331,18 @@ impl SdoClient {
             self.len = 0;
             return Some(SdoOutcome::Failed { error, abort: None });
         }
+        // A late answer to a request this client already gave up on (timed out, aborted and
+        // sent again, or moved on to the next object): on a slow bus or a loaded machine it
+        // arrives while the next transfer waits. It names another object; ignore it and keep
+        // waiting, without extending this transfer's deadline.
+        let stale = match self.stage {
+            Stage::InitiateDownload { .. } => scs == SCS_INITIATE_DOWNLOAD,
+            Stage::InitiateUpload => scs == SCS_INITIATE_UPLOAD,
+            _ => false,
+        } && multiplexer(&data) != (self.index, self.sub);
+        if stale {
+            return None;
+        }
         self.deadline = Some(now + self.timeout);
         match self.stage {
             Stage::Idle => None,
