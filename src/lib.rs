@@ -4,6 +4,7 @@
 //! - [`config`]: the robot description (TOML), validated with errors that name the key.
 //! - [`kinematics`]: the paper's energy model for n tubes, equilibrium, forward and inverse
 //!   kinematics, Jacobian, strain and elastic-stability limits. Pure functions, no I/O.
+//! - [`calibration`]: fitting the model to measured tip positions (`cannula calibrate`).
 //! - [`can`]: the frame-level bus and its backends (SocketCAN, in-process, UDP multicast).
 //! - [`canopen`]: CiA 301 master and slave protocol logic, sans-IO.
 //! - [`drives`]: the CANopen master of a bus of CiA 402 drives (bring-up, cyclic CSP exchange).
@@ -14,6 +15,7 @@
 //! - [`review`]: post-run review of a recording (summary, plots, HTML report, CSV export).
 //! - [`cli`]: the subcommands' implementations behind the thin `cannula` binary.
 
+pub mod calibration;
 pub mod can;
 pub mod canopen;
 pub mod cia402;

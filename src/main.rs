@@ -35,6 +35,8 @@ enum Command {
     Ctl(cannula::cli::ctl::CtlArgs),
     /// Review a recorded run: summary, plots, HTML report, CSV export.
     Review(cannula::cli::review::ReviewArgs),
+    /// Fit the kinematic model to measured tip positions; optionally write the calibrated config.
+    Calibrate(cannula::cli::calibrate::CalibrateArgs),
     /// Benchmarks: `bench loop` times the control loop on the built-in simulator.
     Bench(cannula::cli::bench::BenchArgs),
 }
@@ -75,5 +77,6 @@ fn main() -> anyhow::Result<()> {
         Command::Ctl(args) => cannula::cli::ctl::run(args),
         Command::Review(args) => cannula::cli::review::run(args),
         Command::Bench(args) => cannula::cli::bench::run(args),
+        Command::Calibrate(args) => cannula::cli::calibrate::run(args),
     }
 }

@@ -1,6 +1,7 @@
 //! Implementations of the `cannula` subcommands; `src/main.rs` only parses and dispatches.
 
 pub mod bench;
+pub mod calibrate;
 pub mod can;
 pub mod ctl;
 pub mod drives;
