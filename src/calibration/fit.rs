@@ -61,7 +61,8 @@ pub struct FittedParameter {
     /// The configured value (`None` for the tracker pose, which has none).
     pub nominal: Option<f64>,
     pub value: f64,
-    /// Standard uncertainty; `None` when no measured tip depends on the parameter.
+    /// Standard uncertainty; `None` when the data do not determine the parameter (no measured
+    /// tip depends on it, or it is part of an undetermined combination).
     pub uncertainty: Option<f64>,
     pub identifiable: bool,
     #[serde(skip)]
@@ -114,7 +115,9 @@ pub struct CalibrationReport {
 pub const CORRELATION_LIMIT: f64 = 0.99;
 /// Relative singular value (of the column-scaled Jacobian) below which a combination of
 /// parameters counts as undetermined.
-const NULL_SINGULAR_VALUE: f64 = 1e-6;
+/// (The finite-difference Jacobian is good to about 1e-5 relative, so an exact degeneracy shows
+/// there, far below this.)
+const NULL_SINGULAR_VALUE: f64 = 1e-4;
 /// Tracker parameters: uncertainties are judged against 1 mm and 1 degree.
 const TRACKER_FLOOR_MM: f64 = 1.0;
 const TRACKER_FLOOR_DEG: f64 = 1.0;
@@ -179,11 +182,14 @@ impl Problem<'_> {
             .sum()
     }
 
-    /// Position error vector of one row, in the base frame.
+    /// Position error vector of one row (model minus measurement), in the measurements' frame:
+    /// there, turning the cannula and the tracker together about the base axis changes no
+    /// residual at all, so the Jacobian shows that combination as undetermined (in the base
+    /// frame it would turn the residuals themselves and look determined by the noise).
     fn row_error(&self, x: &DVector<f64>, row: &Measurement, pred: &Prediction) -> Vector3<f64> {
         match self.pose(x) {
-            Some((r, t, c)) => r * (row.position_mm - c) + t - pred.position_mm,
-            None => row.position_mm - pred.position_mm,
+            Some((r, t, c)) => r.inverse() * (pred.position_mm - t) - (row.position_mm - c),
+            None => pred.position_mm - row.position_mm,
         }
     }
 
@@ -195,12 +201,12 @@ impl Problem<'_> {
             out.fixed_rows_mut::<3>(k).copy_from(&e);
             k += 3;
             if let Some(d) = row.direction {
-                let d = match self.pose(x) {
-                    Some((r, _, _)) => r * d,
-                    None => d,
+                let model_d = match self.pose(x) {
+                    Some((r, _, _)) => r.inverse() * pred.direction,
+                    None => pred.direction,
                 };
                 out.fixed_rows_mut::<3>(k)
-                    .copy_from(&(self.direction_weight * (d - pred.direction)));
+                    .copy_from(&(self.direction_weight * (model_d - d)));
                 k += 3;
             }
         }
@@ -303,10 +309,10 @@ fn kabsch(measured: &[Vector3<f64>], model: &[Vector3<f64>]) -> UnitQuaternion<f
 }
 
 /// Standard uncertainties and correlations from the Jacobian `j` and residual `r` at the
-/// optimum: `cov = s^2 (J^T J)^-1`, `s^2 = |r|^2 / (m - p)`, computed on the column-scaled
-/// Jacobian with its singular values floored (an undetermined direction gets a huge, finite
-/// variance). Also returns the parameters no residual depends on and the undetermined
-/// combinations (index sets).
+/// optimum: `cov = s^2 (J^T J)^+`, `s^2 = |r|^2 / (m - p)`, computed on the column-scaled
+/// Jacobian, pseudo-inverse over its determined directions. The undetermined directions are
+/// returned as combinations (parameter index, weight), and the parameters no residual depends
+/// on separately; neither has an uncertainty.
 struct Covariance {
     cov: DMatrix<f64>,
     no_effect: Vec<bool>,
@@ -334,13 +340,13 @@ fn covariance(j: &DMatrix<f64>, r: &DVector<f64>) -> Covariance {
         let svd = js.svd(false, true);
         let v_t = svd.v_t.expect("v_t requested");
         let smax = svd.singular_values.max();
-        let floor = 1e-10 * smax;
         for (a, &ka) in live.iter().enumerate() {
             for (b, &kb) in live.iter().enumerate() {
                 let mut sum = 0.0;
                 for (s, sv) in svd.singular_values.iter().enumerate() {
-                    let sv = sv.max(floor);
-                    sum += v_t[(s, a)] * v_t[(s, b)] / (sv * sv);
+                    if *sv >= NULL_SINGULAR_VALUE * smax {
+                        sum += v_t[(s, a)] * v_t[(s, b)] / (sv * sv);
+                    }
                 }
                 cov[(ka, kb)] = s2 * sum / (norms[ka] * norms[kb]);
             }
@@ -350,7 +356,7 @@ fn covariance(j: &DMatrix<f64>, r: &DVector<f64>) -> Covariance {
                 let combo: Vec<(usize, f64)> = live
                     .iter()
                     .enumerate()
-                    .filter(|(a, _)| v_t[(s, *a)].abs() > 0.2)
+                    .filter(|(a, _)| v_t[(s, *a)].abs() > 0.05)
                     .map(|(a, &k)| (k, v_t[(s, a)]))
                     .collect();
                 null_combinations.push(combo);
@@ -543,6 +549,8 @@ pub fn calibrate(
             parameters[k].identifiable = false;
         }
     }
+    // Members of an undetermined combination are named there once, not again pair by pair.
+    let mut in_null = vec![false; p];
     for combo in &cov.null_combinations {
         let parts: Vec<String> = combo
             .iter()
@@ -555,11 +563,15 @@ pub fn calibrate(
         ));
         for (k, _) in combo {
             parameters[*k].identifiable = false;
+            parameters[*k].uncertainty = None;
+            in_null[*k] = true;
         }
     }
     for k in 0..p {
         let par = &parameters[k];
-        let Some(u) = par.uncertainty else { continue };
+        let Some(u) = par.uncertainty.filter(|_| !in_null[k]) else {
+            continue;
+        };
         // A parameter with a natural size is judged against its value, an offset (nominally
         // zero) against the floor it must be known to.
         let floor = floors[k];
@@ -585,7 +597,12 @@ pub fn calibrate(
     for a in 0..p {
         for b in a + 1..p {
             let (va, vb) = (cov.cov[(a, a)], cov.cov[(b, b)]);
-            if cov.no_effect[a] || cov.no_effect[b] || va <= 0.0 || vb <= 0.0 {
+            if cov.no_effect[a]
+                || cov.no_effect[b]
+                || (in_null[a] && in_null[b])
+                || va <= 0.0
+                || vb <= 0.0
+            {
                 continue;
             }
             let rho = cov.cov[(a, b)] / (va * vb).sqrt();

@@ -273,7 +273,7 @@ pub fn parse(text: &str, model: &Model) -> Result<Measurements, MeasurementError
                 _ => MAX_COORDINATE_MM,
             };
             if v.abs() > limit {
-                return Err(bad(format!("{v} is outside [-{limit}, {limit}]")));
+                return Err(bad(format!("{cell} is outside [-{limit}, {limit}]")));
             }
             match *col {
                 Column::Beta(i) => beta[i] = v,
