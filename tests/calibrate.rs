@@ -287,7 +287,7 @@ fn bad_measurement_files_are_refused_naming_the_line_and_column() {
             "line 1: missing column(s): z_mm",
         ),
         (
-            format!("beta1_mm,beta2_mm,alpha1_rad,alpha2_rad,alpha3_rad,x_mm,y_mm,z_mm\n"),
+            "beta1_mm,beta2_mm,alpha1_rad,alpha2_rad,alpha3_rad,x_mm,y_mm,z_mm\n".into(),
             "missing column(s): beta3_mm",
         ),
         (

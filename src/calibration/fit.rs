@@ -327,7 +327,7 @@ fn covariance(j: &DMatrix<f64>, r: &DVector<f64>) -> Covariance {
     let max_norm = norms.iter().cloned().fold(0.0, f64::max);
     let no_effect: Vec<bool> = norms
         .iter()
-        .map(|&n| !(n > 1e-12 * max_norm.max(1e-300)))
+        .map(|&n| n.is_nan() || n <= 1e-12 * max_norm.max(1e-300))
         .collect();
     let live: Vec<usize> = (0..p).filter(|&k| !no_effect[k]).collect();
     let mut cov = DMatrix::zeros(p, p);

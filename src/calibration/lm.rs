@@ -38,13 +38,18 @@ pub struct LmOutcome {
     pub converged: bool,
 }
 
+/// The residual vector at a parameter vector (`None`: the model is undefined there).
+pub type ResidualFn<'a> = dyn FnMut(&DVector<f64>) -> Option<DVector<f64>> + 'a;
+/// The Jacobian at a parameter vector, given the residual there.
+pub type JacobianFn<'a> = dyn FnMut(&DVector<f64>, &DVector<f64>) -> Option<DMatrix<f64>> + 'a;
+
 /// Minimises `|r(x)|^2` from `x0`. `residual` returns `None` where the model is undefined (the
 /// step is then refused like an uphill one); `jacobian(x, r(x))` gives the Jacobian. `None` from
 /// the start point or its Jacobian ends the fit: there is nothing to descend from.
 pub fn minimize(
     x0: DVector<f64>,
-    residual: &mut dyn FnMut(&DVector<f64>) -> Option<DVector<f64>>,
-    jacobian: &mut dyn FnMut(&DVector<f64>, &DVector<f64>) -> Option<DMatrix<f64>>,
+    residual: &mut ResidualFn<'_>,
+    jacobian: &mut JacobianFn<'_>,
     options: LmOptions,
 ) -> Option<LmOutcome> {
     let mut x = x0;
