@@ -743,3 +743,46 @@ fn calibrate_refuses_bad_input_before_fitting_and_writes_nothing() {
     );
     Config::load(&out_path).unwrap();
 }
+
+#[test]
+fn measured_directions_enter_the_fit_and_recover_a_curvature_exactly() {
+    // Noise-free positions and directions of a model whose middle tube is 5 % more curved,
+    // in the base frame: the fit uses 6 residuals a row and finds the curvature exactly.
+    let config = bench_config();
+    let model = Model::from_config(&config).unwrap();
+    let mut truth = config.clone();
+    truth.tubes[1].precurvature_per_mm *= 1.05;
+    let true_model = Model::from_config(&truth).unwrap();
+    let mut csv = String::from(
+        "# frame: base\nbeta1_mm,beta2_mm,beta3_mm,alpha1_rad,alpha2_rad,alpha3_rad,x_mm,y_mm,z_mm,dir_x,dir_y,dir_z\n",
+    );
+    for k in 0..20 {
+        let f = k as f64 / 19.0;
+        let q = model.joints_from_unit(
+            &[0.2 + 0.6 * f, 0.3 + 0.4 * f, 0.7],
+            &[f, 1.5 - f, -0.5 * f],
+        );
+        let sol = true_model.forward(&q, None).unwrap();
+        let (p, d) = (sol.position(), sol.direction());
+        let cells: Vec<String> = q
+            .beta()
+            .iter()
+            .chain(q.alpha())
+            .chain([p.x, p.y, p.z, d.x, d.y, d.z].iter())
+            .map(|v| format!("{v}"))
+            .collect();
+        csv.push_str(&cells.join(","));
+        csv.push('\n');
+    }
+    let data = measurements::parse(&csv, &model).unwrap();
+    assert!(data.rows.iter().all(|r| r.direction.is_some()));
+    let report = fit(&config, &data, "curvature", 4);
+    assert_eq!(report.residuals, 20 * 6);
+    let k = param(&report, "middle.precurvature_per_mm");
+    assert!(
+        (k.value - truth.tubes[1].precurvature_per_mm).abs() < 1e-7,
+        "{k:?}"
+    );
+    assert!(report.after.rms_mm < 1e-4, "{:?}", report.after);
+    assert!(report.before.rms_mm > 0.5, "{:?}", report.before);
+}

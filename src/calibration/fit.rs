@@ -399,11 +399,13 @@ pub fn calibrate(
     }
     let nominal = Candidate::nominal(&config.tubes);
     let inner_length = config.tubes[0].total_length_mm();
-    let robot_length = rows
+    // At least 1 um, so the % figures stay finite for a cannula retracted behind the plate.
+    let robot_length = (rows
         .iter()
         .map(|r| r.joints.beta_mm[0] + inner_length)
         .sum::<f64>()
-        / rows.len() as f64;
+        / rows.len() as f64)
+        .max(1e-3);
     let nominal_preds =
         predict(config.model, &nominal, rows, None).map_err(CalibrationError::Predict)?;
 
@@ -647,6 +649,9 @@ pub fn calibrate(
             };
             let Ok(fold_preds) = problem.predict(&fit.x, None) else {
                 held.clear();
+                warnings.push(format!(
+                    "cross-validation fold {fold}'s model cannot predict its rows: no held-out error"
+                ));
                 break;
             };
             for (i, row) in rows.iter().enumerate().filter(|(i, _)| !train[*i]) {

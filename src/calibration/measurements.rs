@@ -268,7 +268,8 @@ pub fn parse(text: &str, model: &Model) -> Result<Measurements, MeasurementError
                 return Err(bad(format!("{cell} is not a finite number")));
             }
             let limit = match col {
-                Column::Alpha(_) => 1e3,
+                // 16 turns: beyond any stage, and it bounds the continuation's steps per row.
+                Column::Alpha(_) => 100.0,
                 Column::Direction(_) => 1.0 + DIRECTION_NORM_TOLERANCE,
                 _ => MAX_COORDINATE_MM,
             };
