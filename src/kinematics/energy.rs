@@ -142,9 +142,26 @@ impl Model {
 
     pub(crate) fn equilibrium_in(
         &self,
+        regions: Regions,
+        alpha: &[f64; MAX_TUBES],
+        warm: Option<&[f64]>,
+    ) -> Result<Equilibrium, KinError> {
+        self.equilibrium_capped(
+            regions,
+            alpha,
+            warm,
+            self.settings.equilibrium_max_iterations,
+        )
+    }
+
+    /// [`Model::equilibrium_in`] with at most `max_it` Newton iterations (continuation refines
+    /// its step instead of letting Newton wander far, possibly onto another branch).
+    pub(crate) fn equilibrium_capped(
+        &self,
         mut regions: Regions,
         alpha: &[f64; MAX_TUBES],
         warm: Option<&[f64]>,
+        max_it: u32,
     ) -> Result<Equilibrium, KinError> {
         let n = self.n;
         let mut theta = *alpha;
@@ -167,7 +184,6 @@ impl Model {
             }
         }
         let tol = self.settings.equilibrium_tolerance_rad;
-        let max_it = self.settings.equilibrium_max_iterations;
         let mut grad = [0.0; MAX_TUBES];
         let mut hess: Mat = [[0.0; MAX_TUBES]; MAX_TUBES];
         let mut energy = self.energy_derivatives(&regions, alpha, &theta, &mut grad, &mut hess);

@@ -149,13 +149,13 @@ pub struct IkResult {
 /// cold inverse kinematics solve (built once, off the loop; searching it does not allocate).
 #[derive(Debug, Clone)]
 pub struct SeedTable {
-    entries: Vec<Seed>,
+    pub(crate) entries: Vec<Seed>,
 }
 
 #[derive(Debug, Clone, Copy)]
-struct Seed {
-    joints: Joints,
-    theta: [f64; MAX_TUBES],
+pub(crate) struct Seed {
+    pub(crate) joints: Joints,
+    pub(crate) theta: [f64; MAX_TUBES],
     position: Vector3<f64>,
     direction: Vector3<f64>,
 }
@@ -171,7 +171,7 @@ impl SeedTable {
 }
 
 /// How many of the nearest seeds a cold solve tries.
-const COLD_SEEDS: usize = 16;
+pub(crate) const COLD_SEEDS: usize = 16;
 
 /// The radical inverse of `k` in `base` (a Halton coordinate in [0, 1)).
 fn halton(mut k: usize, base: usize) -> f64 {
@@ -184,13 +184,42 @@ fn halton(mut k: usize, base: usize) -> f64 {
     r
 }
 
+/// Indices of the seeds whose tips are nearest the target (position, and direction weighted by
+/// the orientation weight), nearest first; `usize::MAX` marks unused slots.
+pub(crate) fn nearest_seeds(
+    target: &IkTarget,
+    seeds: &SeedTable,
+    options: &IkOptions,
+) -> [usize; COLD_SEEDS] {
+    let w2 = options.orientation_weight_mm_per_rad.powi(2);
+    let mut best_idx = [usize::MAX; COLD_SEEDS];
+    let mut best_cost = [f64::INFINITY; COLD_SEEDS];
+    for (k, s) in seeds.entries.iter().enumerate() {
+        let mut c = (s.position - target.position_mm).norm_squared();
+        if let Some(d) = target.direction {
+            c += w2 * (s.direction - d).norm_squared();
+        }
+        if c < best_cost[COLD_SEEDS - 1] {
+            let mut j = COLD_SEEDS - 1;
+            while j > 0 && best_cost[j - 1] > c {
+                best_cost[j] = best_cost[j - 1];
+                best_idx[j] = best_idx[j - 1];
+                j -= 1;
+            }
+            best_cost[j] = c;
+            best_idx[j] = k;
+        }
+    }
+    best_idx
+}
+
 /// Residual with up to six rows and its size.
-struct Residual {
-    r: [f64; 6],
-    m: usize,
-    position_error: f64,
-    direction_error: f64,
-    roll_error: f64,
+pub(crate) struct Residual {
+    pub(crate) r: [f64; 6],
+    pub(crate) m: usize,
+    pub(crate) position_error: f64,
+    pub(crate) direction_error: f64,
+    pub(crate) roll_error: f64,
 }
 
 impl Residual {
@@ -200,7 +229,12 @@ impl Residual {
 }
 
 impl Model {
-    fn residual(&self, target: &IkTarget, tip: &nalgebra::Isometry3<f64>, w: f64) -> Residual {
+    pub(crate) fn residual(
+        &self,
+        target: &IkTarget,
+        tip: &nalgebra::Isometry3<f64>,
+        w: f64,
+    ) -> Residual {
         let dp = tip.translation.vector - target.position_mm;
         let mut res = Residual {
             r: [dp.x, dp.y, dp.z, 0.0, 0.0, 0.0],
@@ -274,25 +308,7 @@ impl Model {
         seeds: &SeedTable,
         options: &IkOptions,
     ) -> Result<IkResult, KinError> {
-        let w2 = options.orientation_weight_mm_per_rad.powi(2);
-        let mut best_idx = [usize::MAX; COLD_SEEDS];
-        let mut best_cost = [f64::INFINITY; COLD_SEEDS];
-        for (k, s) in seeds.entries.iter().enumerate() {
-            let mut c = (s.position - target.position_mm).norm_squared();
-            if let Some(d) = target.direction {
-                c += w2 * (s.direction - d).norm_squared();
-            }
-            if c < best_cost[COLD_SEEDS - 1] {
-                let mut j = COLD_SEEDS - 1;
-                while j > 0 && best_cost[j - 1] > c {
-                    best_cost[j] = best_cost[j - 1];
-                    best_idx[j] = best_idx[j - 1];
-                    j -= 1;
-                }
-                best_cost[j] = c;
-                best_idx[j] = k;
-            }
-        }
+        let best_idx = nearest_seeds(target, seeds, options);
         let single = IkOptions {
             restarts: 0,
             ..*options
@@ -363,7 +379,7 @@ impl Model {
     }
 
     /// A deterministic spread of starting points: rotations fanned out, extensions mid-travel.
-    fn restart_seed(&self, initial: &Joints, attempt: u32, total: u32) -> Joints {
+    pub(crate) fn restart_seed(&self, initial: &Joints, attempt: u32, total: u32) -> Joints {
         let mut q = *initial;
         let frac = attempt as f64 / (total + 1) as f64;
         for i in 0..self.n {
@@ -378,7 +394,7 @@ impl Model {
         q
     }
 
-    fn inverse_once(
+    pub(crate) fn inverse_once(
         &self,
         target: &IkTarget,
         initial: &Joints,

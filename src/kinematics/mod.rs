@@ -9,26 +9,34 @@
 //!
 //! Layout: [`tubes`] (the model and its precomputed stiffnesses), [`joints`] (joint values and
 //! the feasible set), [`regions`], [`energy`] (energy, gradient, Hessian, equilibrium),
-//! [`forward`], [`jacobian`], [`ik`], [`safety`], and `linalg` (small fixed-size solvers).
+//! [`forward`], [`jacobian`], [`ik`], [`safety`], [`path`] (the equilibrium followed along a
+//! joint-space line: continuation and snaps), [`branches`] (other stable equilibria at the same
+//! joints), and `linalg` (small fixed-size solvers).
 
 // Dense small-matrix numerics read best as index loops over the leading n x n block.
 #![allow(clippy::needless_range_loop)]
 
+pub mod branches;
 pub mod energy;
 pub mod forward;
 pub mod ik;
+pub mod ik_path;
 pub mod jacobian;
 pub mod joints;
 mod linalg;
+pub mod path;
 pub mod regions;
 pub mod safety;
 pub mod tubes;
 
+pub use branches::BranchSearch;
 pub use energy::Equilibrium;
 pub use forward::{BackbonePoint, ForwardSolution};
 pub use ik::{IkOptions, IkResult, IkTarget, SeedTable, TargetError};
+pub use ik_path::PathIk;
 pub use jacobian::Jacobian;
 pub use joints::{Joints, LimitError};
+pub use path::{PathOptions, PathOutcome, Snap, SnapKind};
 pub use regions::{Region, Regions};
 pub use safety::{DesignCheck, PairStability, TubeDesign};
 pub use tubes::{Model, Tube};
