@@ -194,3 +194,89 @@ fn bad_config_fails_with_the_key() {
         "{out}"
     );
 }
+
+#[test]
+fn ik_answers_are_the_tips_reached_from_home_and_fk_follows_paths_through_snaps() {
+    // The new user's run: targets without `initial`. Each answer's tip must be what `kin fk`
+    // reports for the answer joints walked from the configured home pose (the fk path walk).
+    let text = std::fs::read_to_string(DEFAULT).unwrap();
+    let (config, _) = cannula::config::Config::from_toml_str(&text).unwrap();
+    let home_b = config.control.home_beta_mm.clone().unwrap();
+    let home_a = config.control.home_alpha_rad.clone().unwrap();
+    let joints = [
+        ([-150.0, -110.0, -70.0], [0.3, 1.9, -0.7]),
+        ([-180.0, -100.0, -80.0], [2.5, -2.0, 1.0]),
+        ([-130.0, -95.0, -65.0], [-2.8, 2.9, 0.4]),
+        ([-160.0, -118.0, -88.0], [1.0, -3.0, -2.5]),
+    ];
+    let fk_in: String = joints
+        .iter()
+        .map(|(b, a)| format!("{{\"beta_mm\":{b:?},\"alpha_rad\":{a:?}}}\n"))
+        .collect();
+    let (_, fk, all) = run(&["kin", "fk", "--config", DEFAULT], &fk_in);
+    let fk: Vec<Value> = fk.into_iter().filter(|l| l["tip"].is_object()).collect();
+    assert!(fk.len() >= 3, "{all}");
+    let ik_in: String = fk
+        .iter()
+        .map(|l| format!("{{\"position_mm\":{}}}\n", l["tip"]["position_mm"]))
+        .collect();
+    let (ok, ik, all) = run(&["kin", "ik", "--config", DEFAULT], &ik_in);
+    assert!(ok, "{all}");
+    let mut reachable = 0;
+    for (l, f) in ik.iter().zip(&fk) {
+        assert_eq!(l["path_start"], "home", "{l}");
+        assert!(l["bistable"].is_boolean() && l["min_stability_margin"].is_f64());
+        let walk_in = format!(
+            "{{\"beta_mm\":{},\"alpha_rad\":{},\"path_from\":{{\"beta_mm\":{home_b:?},\"alpha_rad\":{home_a:?}}}}}\n",
+            l["beta_mm"], l["alpha_rad"]
+        );
+        let (_, walked, all) = run(&["kin", "fk", "--config", DEFAULT], &walk_in);
+        let w = &walked[0];
+        assert_eq!(w["path"]["snaps"], 0, "{all}");
+        let d: f64 = (0..3)
+            .map(|k| {
+                w["tip"]["position_mm"][k].as_f64().unwrap()
+                    - l["tip"]["position_mm"][k].as_f64().unwrap()
+            })
+            .map(|v| v * v)
+            .sum::<f64>()
+            .sqrt();
+        assert!(d < 1e-6, "ik tip and walked tip {d} mm apart: {l} / {w}");
+        if l["reachable"].as_bool().unwrap() {
+            reachable += 1;
+            let e: f64 = (0..3)
+                .map(|k| {
+                    w["tip"]["position_mm"][k].as_f64().unwrap()
+                        - f["tip"]["position_mm"][k].as_f64().unwrap()
+                })
+                .map(|v| v * v)
+                .sum::<f64>()
+                .sqrt();
+            assert!(e < 1e-6, "reachable but {e} mm off: {l}");
+        }
+    }
+    assert!(reachable >= 3, "{ik:?}");
+
+    // Winding the middle tube up snaps; fk names the place and says the joints are bistable.
+    let (_, wind, all) = run(
+        &["kin", "fk", "--config", DEFAULT],
+        "{\"beta_mm\":[-150,-110,-70],\"alpha_rad\":[0,7,0],\"initial\":{\"beta_mm\":[-150,-110,-70],\"alpha_rad\":[0,0,0]}}\n\
+         {\"beta_mm\":[-150,-110,-70],\"alpha_rad\":[0,3.2,0]}\n\
+         {\"beta_mm\":[-150,-110,-70],\"alpha_rad\":[0,3.2,0],\"theta_init_rad\":[0,0,0],\"path_from\":{\"beta_mm\":[-150,-110,-70],\"alpha_rad\":[0,0,0]}}\n",
+    );
+    let snap = &wind[0]["path"]["snap_at"];
+    assert_eq!(wind[0]["path"]["snaps"], 1, "{all}");
+    let f = snap["fraction"].as_f64().unwrap();
+    assert!(f > 0.5 && f < 0.9, "{snap}");
+    assert!((snap["alpha_rad"][1].as_f64().unwrap() - 7.0 * f).abs() < 1e-9);
+    assert_eq!(wind[1]["bistable"], true, "{}", wind[1]);
+    assert!(wind[1]["other_branch"]["tip_position_mm"].is_array());
+    assert!(wind[2]["error"].as_str().unwrap().contains("path_from"));
+
+    let (ok, json, all) = run(&["kin", "check", "--config", DEFAULT, "--json"], "");
+    assert!(ok, "{all}");
+    let b = &json[0]["branches"];
+    let frac = b["bistable_fraction"].as_f64().unwrap();
+    assert!(frac > 0.1 && frac <= 1.0, "{b}");
+    assert!(b["min_stability_margin"].as_f64().unwrap() > 0.0);
+}

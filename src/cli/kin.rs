@@ -2,9 +2,14 @@
 //! input line, stdin to stdout) and the design check as a table or JSON.
 //!
 //! A bad line gives `{"error": "..."}` on its output line and the next lines are still processed.
-//! `ik` starts each line from the line's `initial` joints, else warm from the previous line's
-//! result (a trajectory streams through it as through the control loop); the first line, and
-//! any line the local solve cannot reach, goes to a cold solve from a table of seeds.
+//! `ik` answers hold along a path: from the line's `initial` joints (else the configured home
+//! pose, `control.home_*`) along the straight joint-space line to the answer, which is what
+//! `move_joints` drives. The reported tip, `converged` and `reachable` are those of the
+//! equilibrium followed along that line; the search tries the start, then a table of seeds, and
+//! keeps the closest path-consistent answer when none reaches the target. `fk` with `path_from`
+//! (or `initial`) follows the equilibrium from those joints, through any snap (named); without
+//! it, from the straight configuration. Both say `bistable` when the joints admit another
+//! stable equilibrium, with that branch's tip.
 
 use std::io::{BufRead, BufWriter, Write};
 use std::path::PathBuf;
@@ -15,8 +20,8 @@ use serde::{Deserialize, Serialize};
 use crate::config::Config;
 use crate::kinematics::forward::roll_of;
 use crate::kinematics::{
-    BackbonePoint, DesignCheck, ForwardSolution, IkOptions, IkResult, IkTarget, Joints, Model,
-    SeedTable,
+    BackbonePoint, BranchSurvey, DesignCheck, ForwardSolution, IkOptions, IkTarget, Joints, Model,
+    PathIk, PathOptions, SeedTable, Snap,
 };
 
 #[derive(Debug, clap::Args)]
@@ -60,18 +65,27 @@ pub fn run(args: KinArgs) -> anyhow::Result<()> {
         tracing::warn!("{}: {w}", path.display());
     }
     let model = Model::from_config(&config)?;
+    let home = crate::control::daemon::home_joints(&model, &config.control)?;
     let stdin = std::io::stdin().lock();
     let mut out = BufWriter::new(std::io::stdout().lock());
     match args.command {
         KinCommand::Fk(_) => run_fk(&model, stdin, &mut out)?,
-        KinCommand::Ik(_) => run_ik(&model, stdin, &mut out)?,
+        KinCommand::Ik(_) => run_ik(&model, &home, stdin, &mut out)?,
         KinCommand::Check { json, .. } => {
             let check = model.design_check();
+            let survey = model.branch_survey(SURVEY_SAMPLES);
             if json {
-                serde_json::to_writer(&mut out, &check)?;
+                serde_json::to_writer(
+                    &mut out,
+                    &CheckOut {
+                        check: &check,
+                        branches: &survey,
+                    },
+                )?;
                 writeln!(out)?;
             } else {
                 write_check_table(&check, &mut out)?;
+                write_survey(&survey, model.tube_count(), &mut out)?;
             }
             out.flush()?;
             if !check.ok {
@@ -89,6 +103,16 @@ pub fn run(args: KinArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Configurations `kin check` samples for its branch survey (about 0.1 s).
+const SURVEY_SAMPLES: usize = 512;
+
+#[derive(Serialize)]
+struct CheckOut<'a> {
+    #[serde(flatten)]
+    check: &'a DesignCheck,
+    branches: &'a BranchSurvey,
+}
+
 /// One `fk` input line.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -97,6 +121,9 @@ pub struct FkRequest {
     pub alpha_rad: Vec<f64>,
     #[serde(default)]
     pub theta_init_rad: Option<Vec<f64>>,
+    /// Joints the cannula comes from (at rest there): the FK along the line from them.
+    #[serde(default, alias = "initial")]
+    pub path_from: Option<InitialJoints>,
     #[serde(default)]
     pub backbone_step_mm: Option<f64>,
 }
@@ -127,8 +154,73 @@ struct FkOut {
     stable: bool,
     max_strain: Vec<f64>,
     strain_ok: bool,
+    /// A second stable equilibrium exists at these joints.
+    bistable: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    other_branch: Option<BranchOut>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    path: Option<PathOut>,
     #[serde(skip_serializing_if = "Option::is_none")]
     backbone_mm: Option<Vec<[f64; 3]>>,
+}
+
+/// The other stable equilibrium at the same joints.
+#[derive(Debug, Serialize)]
+struct BranchOut {
+    tip_position_mm: [f64; 3],
+    tip_direction: [f64; 3],
+    tube_angles_rad: Vec<f64>,
+    stability_margin: f64,
+}
+
+/// The walk from `path_from`.
+#[derive(Debug, Serialize)]
+struct PathOut {
+    from_beta_mm: Vec<f64>,
+    from_alpha_rad: Vec<f64>,
+    /// Snaps passed on the way (the shape reported is the one after them).
+    snaps: u32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    snap_at: Option<SnapOut>,
+    min_stability_margin: f64,
+}
+
+/// Where a path leaves its branch.
+#[derive(Debug, Serialize)]
+struct SnapOut {
+    /// Fraction of the path from its start (0) to its end (1).
+    fraction: f64,
+    beta_mm: Vec<f64>,
+    alpha_rad: Vec<f64>,
+    stability_margin: f64,
+}
+
+fn snap_out(s: &Snap) -> SnapOut {
+    SnapOut {
+        fraction: s.fraction,
+        beta_mm: s.joints.beta().to_vec(),
+        alpha_rad: s.joints.alpha().to_vec(),
+        stability_margin: s.stability_margin,
+    }
+}
+
+/// The other branch at `q`, if the search finds one.
+fn other_branch(
+    model: &Model,
+    q: &Joints,
+    sol: &ForwardSolution,
+) -> anyhow::Result<Option<BranchOut>> {
+    let found = model.other_branches(q, sol.theta())?;
+    Ok(found.other.map(|o| {
+        let p = o.position();
+        let d = o.direction();
+        BranchOut {
+            tip_position_mm: [p.x, p.y, p.z],
+            tip_direction: [d.x, d.y, d.z],
+            tube_angles_rad: o.theta().to_vec(),
+            stability_margin: o.stability_margin,
+        }
+    }))
 }
 
 fn tip_out(sol: &ForwardSolution) -> TipOut {
@@ -158,7 +250,29 @@ pub fn fk_line(model: &Model, line: &str) -> String {
 fn fk_value(model: &Model, line: &str) -> anyhow::Result<String> {
     let req: FkRequest = serde_json::from_str(line).context("bad input line")?;
     let q = Joints::new(&req.beta_mm, &req.alpha_rad)?;
-    let sol = model.forward(&q, req.theta_init_rad.as_deref())?;
+    model.check_joints(&q)?;
+    let (sol, path) = match &req.path_from {
+        None => (model.forward(&q, req.theta_init_rad.as_deref())?, None),
+        Some(from) => {
+            if req.theta_init_rad.is_some() {
+                anyhow::bail!(
+                    "theta_init_rad and path_from exclude each other (path_from starts at rest)"
+                );
+            }
+            let start = Joints::new(&from.beta_mm, &from.alpha_rad).context("path_from")?;
+            model.check_joints(&start).context("path_from")?;
+            let walk = model.follow_path_from_rest(&start, &q, &PathOptions::default(), true)?;
+            let path = PathOut {
+                from_beta_mm: start.beta().to_vec(),
+                from_alpha_rad: start.alpha().to_vec(),
+                snaps: walk.snaps,
+                snap_at: walk.snap.as_ref().map(snap_out),
+                min_stability_margin: walk.min_stability_margin,
+            };
+            (walk.solution, Some(path))
+        }
+    };
+    let other = other_branch(model, &q, &sol)?;
     let backbone_mm = match req.backbone_step_mm {
         None => None,
         Some(step) => {
@@ -185,6 +299,9 @@ fn fk_value(model: &Model, line: &str) -> anyhow::Result<String> {
         stable: sol.stable,
         max_strain: sol.max_strain().to_vec(),
         strain_ok: sol.strain_ok,
+        bistable: other.is_some(),
+        other_branch: other,
+        path,
         backbone_mm,
     };
     Ok(serde_json::to_string(&out)?)
@@ -232,34 +349,38 @@ struct IkOut<'a> {
     direction_error_rad: f64,
     roll_error_rad: f64,
     iterations: u32,
+    /// The equilibrium reached along the path from the start.
     tip: TipOut,
+    /// Where the path starts: `initial` or `home`.
+    path_start: &'static str,
+    /// Smallest stability margin along the path (N mm / rad).
+    min_stability_margin: f64,
+    /// Where the path to a closer answer snaps (that answer was refused for it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    snap_at: Option<SnapOut>,
+    bistable: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    other_branch: Option<BranchOut>,
 }
 
-/// State carried between `ik` lines: the last result warm-starts the next line.
+/// What `ik` lines share: the home pose (the path start without `initial`) and the seeds.
 pub struct IkSession<'m> {
     model: &'m Model,
-    last: Option<IkResult>,
+    home: Joints,
     seeds: Option<SeedTable>,
 }
 
-/// Seeds of cold solves (about 40 ms to build, once, on the first cold line).
+/// Seeds of cold solves (about 40 ms to build, once, on the first line).
 const SEED_SAMPLES: usize = 4096;
 
 impl<'m> IkSession<'m> {
-    pub fn new(model: &'m Model) -> Self {
+    /// `home`: the start of every path whose line has no `initial`.
+    pub fn new(model: &'m Model, home: Joints) -> Self {
         IkSession {
             model,
-            last: None,
+            home,
             seeds: None,
         }
-    }
-
-    fn cold(&mut self, target: &IkTarget, options: &IkOptions) -> anyhow::Result<IkResult> {
-        let model = self.model;
-        let seeds = self
-            .seeds
-            .get_or_insert_with(|| model.seed_table(SEED_SAMPLES));
-        Ok(model.inverse_cold(target, seeds, options)?)
     }
 
     /// The output line for one `ik` input line.
@@ -274,30 +395,29 @@ impl<'m> IkSession<'m> {
         let req: IkRequest = serde_json::from_str(line).context("bad input line")?;
         let target = IkTarget::new(req.position_mm, req.direction, req.roll_rad)?;
         let model = self.model;
-        let options = IkOptions::default();
-        let result = match (&req.initial, self.last) {
-            (Some(init), _) => {
-                let q = Joints::new(&init.beta_mm, &init.alpha_rad)?;
-                model.check_joints(&q)?;
-                let r = model.inverse(&target, &q, None, &options)?;
-                if r.reachable {
-                    r
-                } else {
-                    better(r, self.cold(&target, &options)?)
-                }
+        let (start, path_start) = match &req.initial {
+            Some(init) => {
+                let q = Joints::new(&init.beta_mm, &init.alpha_rad).context("initial")?;
+                model.check_joints(&q).context("initial")?;
+                (q, "initial")
             }
-            (None, Some(last)) => {
-                let r =
-                    model.inverse(&target, &last.joints, Some(last.solution.theta()), &options)?;
-                if r.reachable {
-                    r
-                } else {
-                    better(r, self.cold(&target, &options)?)
-                }
-            }
-            (None, None) => self.cold(&target, &options)?,
+            None => (self.home, "home"),
         };
-        self.last = Some(result);
+        // The start at rest: its equilibrium from the straight configuration.
+        let at_start = model.forward(&start, None)?;
+        let seeds = self
+            .seeds
+            .get_or_insert_with(|| model.seed_table(SEED_SAMPLES));
+        let answer: PathIk = model.inverse_on_path(
+            &target,
+            &start,
+            at_start.theta(),
+            Some(seeds),
+            &IkOptions::default(),
+            &PathOptions::default(),
+        )?;
+        let result = answer.result;
+        let other = other_branch(model, &result.joints, &result.solution)?;
         let out = IkOut {
             beta_mm: result.joints.beta(),
             alpha_rad: result.joints.alpha(),
@@ -308,25 +428,24 @@ impl<'m> IkSession<'m> {
             roll_error_rad: result.roll_error_rad,
             iterations: result.iterations,
             tip: tip_out(&result.solution),
+            path_start,
+            min_stability_margin: answer.min_stability_margin,
+            snap_at: answer.snap.as_ref().map(snap_out),
+            bistable: other.is_some(),
+            other_branch: other,
         };
         Ok(serde_json::to_string(&out)?)
     }
 }
 
-/// The reachable one, else the one with the smaller position error.
-fn better(a: IkResult, b: IkResult) -> IkResult {
-    if b.reachable && !a.reachable
-        || (a.reachable == b.reachable && b.position_error_mm < a.position_error_mm)
-    {
-        b
-    } else {
-        a
-    }
-}
-
 /// Runs `ik` over every line of `input`.
-pub fn run_ik(model: &Model, input: impl BufRead, out: &mut impl Write) -> std::io::Result<()> {
-    let mut session = IkSession::new(model);
+pub fn run_ik(
+    model: &Model,
+    home: &Joints,
+    input: impl BufRead,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
+    let mut session = IkSession::new(model, *home);
     for line in input.lines() {
         let line = line?;
         if line.trim().is_empty() {
@@ -335,6 +454,21 @@ pub fn run_ik(model: &Model, input: impl BufRead, out: &mut impl Write) -> std::
         writeln!(out, "{}", session.line(&line))?;
     }
     Ok(())
+}
+
+/// The branch survey under the design table.
+fn write_survey(s: &BranchSurvey, n: usize, out: &mut impl Write) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "branches: {:.1} % of {} sampled configurations are bistable (a second stable \
+         equilibrium: the shape depends on the way there); smallest stability margin {:.4} N mm/rad \
+         at beta_mm {:?}, alpha_rad {:?}",
+        100.0 * s.bistable_fraction,
+        s.samples,
+        s.min_stability_margin,
+        &s.min_margin_beta_mm[..n],
+        &s.min_margin_alpha_rad[..n],
+    )
 }
 
 /// The design check as a table for people.

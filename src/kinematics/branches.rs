@@ -70,7 +70,7 @@ impl Model {
                 }
             } else {
                 let j = k - combos;
-                guess[j / 2] += if j % 2 == 0 { PI } else { -PI };
+                guess[j / 2] += if j.is_multiple_of(2) { PI } else { -PI };
             }
             let Ok(eq) = self.equilibrium_in(regions, &q.alpha_rad, Some(&guess[..n])) else {
                 continue;
@@ -99,5 +99,64 @@ impl Model {
             stable_count: count as u32,
             other,
         })
+    }
+}
+
+/// How multi-stable a design is over its joint space.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct BranchSurvey {
+    /// Configurations sampled (a Halton sequence over the feasible set, rotations over a turn
+    /// each way).
+    pub samples: usize,
+    /// Fraction of them where a second stable equilibrium exists.
+    pub bistable_fraction: f64,
+    /// Smallest stability margin of the sampled equilibria, from the straight configuration
+    /// (N mm / rad).
+    pub min_stability_margin: f64,
+    /// Where it was seen.
+    pub min_margin_beta_mm: [f64; MAX_TUBES],
+    pub min_margin_alpha_rad: [f64; MAX_TUBES],
+}
+
+impl Model {
+    /// Samples `samples` configurations and counts the multi-stable ones (off the loop).
+    pub fn branch_survey(&self, samples: usize) -> BranchSurvey {
+        const PRIMES: [usize; 2 * MAX_TUBES] = [2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37];
+        let n = self.n;
+        let mut out = BranchSurvey {
+            samples: 0,
+            bistable_fraction: 0.0,
+            min_stability_margin: f64::INFINITY,
+            min_margin_beta_mm: [0.0; MAX_TUBES],
+            min_margin_alpha_rad: [0.0; MAX_TUBES],
+        };
+        let mut bistable = 0usize;
+        for k in 1..=samples {
+            let mut u = [0.0; MAX_TUBES];
+            let mut a = [0.0; MAX_TUBES];
+            for i in 0..n {
+                // Other bases than the seed table's, so the two samples differ.
+                u[i] = super::ik::halton(k, PRIMES[(i + 1) % (2 * n)]);
+                a[i] = TAU * (super::ik::halton(k, PRIMES[(n + i + 1) % (2 * n)]) - 0.5);
+            }
+            let q = self.joints_from_unit(&u[..n], &a[..n]);
+            let Ok(sol) = self.forward(&q, None) else {
+                continue;
+            };
+            out.samples += 1;
+            if sol.stability_margin < out.min_stability_margin {
+                out.min_stability_margin = sol.stability_margin;
+                out.min_margin_beta_mm = q.beta_mm;
+                out.min_margin_alpha_rad = q.alpha_rad;
+            }
+            if self
+                .other_branches(&q, sol.theta())
+                .is_ok_and(|b| b.bistable())
+            {
+                bistable += 1;
+            }
+        }
+        out.bistable_fraction = bistable as f64 / out.samples.max(1) as f64;
+        out
     }
 }

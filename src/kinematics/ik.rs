@@ -174,7 +174,7 @@ impl SeedTable {
 pub(crate) const COLD_SEEDS: usize = 16;
 
 /// The radical inverse of `k` in `base` (a Halton coordinate in [0, 1)).
-fn halton(mut k: usize, base: usize) -> f64 {
+pub(crate) fn halton(mut k: usize, base: usize) -> f64 {
     let (mut f, mut r) = (1.0, 0.0);
     while k > 0 {
         f /= base as f64;

@@ -29,7 +29,7 @@ pub mod regions;
 pub mod safety;
 pub mod tubes;
 
-pub use branches::BranchSearch;
+pub use branches::{BranchSearch, BranchSurvey};
 pub use energy::Equilibrium;
 pub use forward::{BackbonePoint, ForwardSolution};
 pub use ik::{IkOptions, IkResult, IkTarget, SeedTable, TargetError};
