@@ -5,7 +5,7 @@
 use std::hint::black_box;
 
 use cannula::config::Config;
-use cannula::kinematics::{IkOptions, IkTarget, Joints, Model};
+use cannula::kinematics::{IkOptions, IkTarget, Joints, Model, PathOptions};
 use criterion::{criterion_group, criterion_main, Criterion};
 
 fn model() -> Model {
@@ -63,6 +63,54 @@ fn bench(c: &mut Criterion) {
     let seeds = m.seed_table(4096);
     c.bench_function("ik_cold_seeded", |b| {
         b.iter(|| m.inverse_cold(black_box(&target), &seeds, &opts).unwrap())
+    });
+
+    // The loop's solve: warm IK plus the continuation step from the commanded joints.
+    let path = PathOptions::default();
+    c.bench_function("ik_warm_on_path_control_loop_0.01mm", |b| {
+        let mut step = IkTarget::from_solution(&sol, false, false);
+        step.position_mm.x += 0.01;
+        b.iter(|| {
+            m.inverse_warm_on_path(black_box(&step), &q, sol.theta(), &loop_opts, &path)
+                .unwrap()
+        })
+    });
+    // A cold answer that must hold along the line from the configured home pose: targets the
+    // robot reaches from home (so a path-consistent answer exists), cycled.
+    let (config, _) =
+        Config::load(concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml")).unwrap();
+    let home = cannula::control::daemon::home_joints(&m, &config.control).unwrap();
+    let home_sol = m.forward(&home, None).unwrap();
+    let targets: Vec<IkTarget> = (0..16)
+        .filter_map(|k| {
+            let u = [0.2 + 0.04 * k as f64, 0.5, 0.3 + 0.03 * k as f64];
+            let a = [0.3 * k as f64 - 2.0, 1.5 - 0.2 * k as f64, 0.1 * k as f64];
+            let q = m.joints_from_unit(&u, &a);
+            let walk = m
+                .follow_path(&home, home_sol.theta(), &q, &path, false)
+                .ok()?;
+            walk.holds()
+                .then(|| IkTarget::from_solution(&walk.solution, false, false))
+        })
+        .collect();
+    assert!(targets.len() >= 8, "{} targets", targets.len());
+    let mut k = 0;
+    c.bench_function("ik_cold_with_path_check_from_home", |b| {
+        b.iter(|| {
+            k = (k + 1) % targets.len();
+            let r = m
+                .inverse_on_path(
+                    black_box(&targets[k]),
+                    &home,
+                    home_sol.theta(),
+                    Some(&seeds),
+                    &opts,
+                    &path,
+                )
+                .unwrap();
+            assert!(r.result.reachable);
+            r
+        })
     });
 }
 
