@@ -124,6 +124,11 @@ pub enum FaultCause {
     IkFailed { s: f64 },
     #[error("the forward kinematics of the measured joints failed")]
     MeasuredShape,
+    #[error(
+        "the measured tip jumped {jump_mm:.3} mm in one cycle: the tubes snapped to another \
+         equilibrium between the measured joints (more than the joints' motion explains)"
+    )]
+    BranchJump { jump_mm: f64 },
     #[error("{count} deadlines missed in a row")]
     Overruns { count: u32 },
     #[error("joint {joint} target {value:.4} is outside its stage travel")]
@@ -191,6 +196,8 @@ pub struct LoopStatus {
     pub last_motion: Option<MotionEnd>,
     pub fault: Option<FaultCause>,
     pub measured: Joints,
+    /// Equilibrium angles of the measured joints, followed by the loop across the run.
+    pub measured_theta: [f64; MAX_TUBES],
     pub commanded: Joints,
     /// Equilibrium angles of the commanded joints (to warm-start checks off the loop).
     pub commanded_theta: [f64; MAX_TUBES],

@@ -26,7 +26,9 @@ use super::safety::Safety;
 use super::tip_path::{JointRateLimits, TipMotion, TipMotionError, TipMotionLimits, MAX_JOINTS};
 use crate::cia402::{AxisConfig, State};
 use crate::drives::{DriveEvent, DriveNetwork, DrivesError};
-use crate::kinematics::{ForwardSolution, IkOptions, IkTarget, Joints, Model, MAX_TUBES};
+use crate::kinematics::{
+    ForwardSolution, IkOptions, IkTarget, Joints, Model, PathOptions, MAX_TUBES,
+};
 use crate::record::{self, LogLevel, LoopEvent, LoopRecorder, StateRecord};
 use crate::server::{Mode, MotionKind, MotionOutcome};
 
@@ -174,6 +176,8 @@ pub struct ControlCycle {
 
     measured: Joints,
     measured_theta: [f64; MAX_TUBES],
+    /// The joints `measured_theta` belongs to (the start of the next cycle's continuation).
+    measured_walked_from: Joints,
     measured_solution: Option<ForwardSolution>,
     /// Whether every drive has sent feedback since start (before that, measured is a guess).
     feedback_complete: bool,
@@ -232,6 +236,7 @@ impl ControlCycle {
             last_motion: None,
             measured: home,
             measured_theta: theta,
+            measured_walked_from: home,
             measured_solution: solution,
             feedback_complete: false,
             commanded: home,
@@ -347,19 +352,42 @@ impl ControlCycle {
                 _ => complete = false,
             }
         }
-        if complete && !self.feedback_complete {
+        let first_feedback = complete && !self.feedback_complete;
+        if first_feedback {
             // First full feedback: command where the stages are, so nothing jumps.
             self.commanded = self.measured;
             self.feedback_complete = true;
         }
-        let warm = self.measured_theta;
-        match self
-            .model
-            .forward_unchecked(&self.measured, Some(&warm[..self.n]))
-        {
-            Ok(solution) => {
-                self.measured_theta[..self.n].copy_from_slice(solution.theta());
+        // The shape of the measured joints follows its branch across the whole run: from the
+        // last cycle's joints and angles by continuation (one step, the cycle's motion). Before
+        // the first full feedback there is no history: the shape at rest.
+        let n = self.n;
+        let walked = if self.feedback_complete && !first_feedback {
+            self.model
+                .follow_path(
+                    &self.measured_walked_from,
+                    &self.measured_theta[..n],
+                    &self.measured,
+                    &PathOptions::default(),
+                    true,
+                )
+                .map(|w| (w.solution, w.snaps))
+        } else {
+            self.model
+                .forward_unchecked(&self.measured, None)
+                .map(|s| (s, 0))
+        };
+        match walked {
+            Ok((solution, snaps)) => {
+                let jump_mm = self
+                    .measured_solution
+                    .map_or(0.0, |s| (s.position() - solution.position()).norm());
+                self.measured_theta[..n].copy_from_slice(solution.theta());
+                self.measured_walked_from = self.measured;
                 self.measured_solution = Some(solution);
+                if snaps > 0 && self.power == Power::Enabled {
+                    self.enter_fault(FaultCause::BranchJump { jump_mm }, now_ns);
+                }
             }
             Err(_) => {
                 self.measured_solution = None;
@@ -1149,6 +1177,7 @@ impl ControlCycle {
             last_motion: self.last_motion,
             fault: self.fault,
             measured: self.measured,
+            measured_theta: self.measured_theta,
             commanded: self.commanded,
             commanded_theta: self.commanded_theta,
             tip_position_mm: tip_position,

@@ -183,6 +183,14 @@ impl LoopHandle {
                 &status.commanded_theta[..start.n],
             )
             .map_err(|e| refused_motion(kind, &e))?;
+        crate::control::branch_check::precheck_joint_branch(
+            &p.model,
+            &status.measured,
+            &status.measured_theta[..start.n],
+            &target,
+            p.safety.config().reach_tolerance_mm,
+        )
+        .map_err(|e| ReplyError::refused(format!("{}: {e}; nothing moved", kind_name(kind))))?;
         let motion_id = self.motion_id();
         self.send(LoopCommand::MoveJoints {
             motion_id,

@@ -1,5 +1,6 @@
 //! The control loop: the fixed-rate thread and its timing ([`rt`]).
 
+pub mod branch_check;
 pub mod bus_tap;
 pub mod command;
 pub mod config;

@@ -12,7 +12,9 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::kinematics::{IkOptions, IkResult, IkTarget, Joints, KinError, Model, MAX_TUBES};
+use crate::kinematics::{
+    IkOptions, IkResult, IkTarget, Joints, KinError, Model, PathOptions, MAX_TUBES,
+};
 
 /// Joints in loop order: extensions of tubes 1..n, then rotations of tubes 1..n.
 pub const MAX_JOINTS: usize = 2 * MAX_TUBES;
@@ -280,7 +282,13 @@ impl TipMotion {
             let ds = s_next - self.s;
             let target = self.path.target_at(s_next);
             let ik = model
-                .inverse(&target, &self.joints, Some(&self.theta[..n]), ik_options)
+                .inverse_warm_on_path(
+                    &target,
+                    &self.joints,
+                    &self.theta[..n],
+                    ik_options,
+                    &PathOptions::default(),
+                )
                 .map_err(|source| TipMotionError::Kinematics { s: s_next, source })?;
             // The joints move (to first order) along dq/ds: the fastest path speed that keeps
             // every joint within its velocity limit and its acceleration from the last cycle.
@@ -322,7 +330,13 @@ impl TipMotion {
         let s_next = (self.s + s_dot * dt).min(1.0);
         let target = self.path.target_at(s_next);
         let ik = model
-            .inverse(&target, &self.joints, Some(&self.theta[..n]), ik_options)
+            .inverse_warm_on_path(
+                &target,
+                &self.joints,
+                &self.theta[..n],
+                ik_options,
+                &PathOptions::default(),
+            )
             .map_err(|source| TipMotionError::Kinematics { s: s_next, source })?;
         let dq_ds = self.dq_ds;
         self.accept(ik, s_next, s_dot, dq_ds, speed_scale, dt)
@@ -383,7 +397,13 @@ impl TipMotion {
                 let n = self.joints.n;
                 let target = self.path.target_at(self.s);
                 model
-                    .inverse(&target, &self.joints, Some(&self.theta[..n]), ik_options)
+                    .inverse_warm_on_path(
+                        &target,
+                        &self.joints,
+                        &self.theta[..n],
+                        ik_options,
+                        &PathOptions::default(),
+                    )
                     .map_err(|source| TipMotionError::Kinematics { s: self.s, source })?
             }
         };
@@ -556,5 +576,64 @@ mod tests {
             assert!(off < 1e-3, "tip left the line by {off} mm");
             prev = s.joints;
         }
+    }
+
+    #[test]
+    fn per_cycle_ik_follows_the_branch_where_the_straight_shape_is_another() {
+        // The middle tube wound to 3.2 rad from 0: the tubes sit on the branch the winding
+        // reached, while the shape from the straight configuration there is the other one
+        // (several mm away). A move_tip of 3 mm from there must stay on the wound branch every
+        // cycle: each cycle's shape is Newton's from the last cycle's angles (the continuation
+        // of that step), the tip stays on the line, and it arrives.
+        let model = model();
+        let from = Joints::new(&[-150.0, -110.0, -70.0], &[0.0, 0.0, 0.0]).unwrap();
+        let q = Joints::new(&[-150.0, -110.0, -70.0], &[0.0, 3.2, 0.0]).unwrap();
+        let wound = model
+            .follow_path_from_rest(&from, &q, &PathOptions::default(), false)
+            .unwrap();
+        assert!(wound.holds());
+        let straight = model.forward(&q, None).unwrap();
+        assert!((straight.position() - wound.solution.position()).norm() > 1.0);
+        let goal = IkTarget {
+            position_mm: wound.solution.position() + Vector3::new(1.0, -2.0, 2.0),
+            direction: None,
+            roll_rad: None,
+        };
+        let path = TipPath::new(
+            wound.solution.position(),
+            wound.solution.tip.rotation,
+            &goal,
+            20.0,
+        );
+        let limits = TipMotionLimits {
+            speed_mm_s: 5.0,
+            acceleration_mm_s2: 50.0,
+            mm_per_rad: 20.0,
+        };
+        let mut motion = TipMotion::new(path, limits, q, wound.solution.theta(), 0.05);
+        let options = IkOptions::control_loop();
+        let rate = rates(10.0, 2.0);
+        let mut theta = wound.solution.equilibrium.theta_rad;
+        let mut apart_min = f64::INFINITY;
+        let mut last = None;
+        for _ in 0..5_000 {
+            let step = motion.step(&model, &rate, &options, 0.002).unwrap();
+            let newton = model.forward(&step.joints, Some(&theta[..3])).unwrap();
+            assert!((newton.position() - step.ik.solution.position()).norm() < 1e-8);
+            assert!(path.distance_from_line(&step.ik.solution.position()) < 0.05);
+            let rest = model.forward(&step.joints, None).unwrap();
+            apart_min = apart_min.min((rest.position() - newton.position()).norm());
+            theta = step.ik.solution.equilibrium.theta_rad;
+            last = Some(step);
+            if step.finished {
+                break;
+            }
+        }
+        let last = last.unwrap();
+        assert!(last.finished);
+        assert!(last.ik.reachable);
+        assert!((last.ik.solution.position() - goal.position_mm).norm() < 1e-6);
+        // The whole way, the straight configuration's shape was another branch.
+        assert!(apart_min > 1.0, "branches only {apart_min} mm apart");
     }
 }
