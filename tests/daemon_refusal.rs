@@ -144,3 +144,58 @@ fn a_path_over_the_strain_limit_is_refused() {
     );
     d.shutdown();
 }
+
+#[test]
+fn a_joint_move_across_a_snap_is_refused_with_the_place_named() {
+    // From home, winding the middle tube 5 rad further passes the fold near 3.16 rad (half way):
+    // the tubes would snap there. Refused before anything moves, naming the fraction and joints.
+    let _one = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let (config, text) = config_in(dir.path(), "");
+    let d = TestDaemon::start(config, text, false);
+    d.enable_and_home();
+    let q = d.status().commanded;
+    let mut alpha = q.alpha().to_vec();
+    alpha[1] += 5.0;
+    let across = Command::MoveJoints(MoveJoints {
+        beta_mm: q.beta().to_vec(),
+        alpha_rad: alpha.clone(),
+        duration_s: None,
+    });
+    refused_and_still(
+        &d,
+        across,
+        ErrorCode::Refused,
+        &["move_joints", "snap", "alpha_rad", "nothing moved"],
+    );
+    let error = d
+        .execute(Command::MoveJoints(MoveJoints {
+            beta_mm: q.beta().to_vec(),
+            alpha_rad: alpha,
+            duration_s: None,
+        }))
+        .unwrap_err();
+    // The fold, found by the kinematics test's independent walk too, is at about 51 % here.
+    let percent: f64 = error
+        .message
+        .split(" % of the way")
+        .next()
+        .and_then(|h| h.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no percentage in {}", error.message));
+    assert!((45.0..58.0).contains(&percent), "{}", error.message);
+
+    // A wind short of the fold goes.
+    let mut short = q.alpha().to_vec();
+    short[1] += 1.5;
+    let (outcome, _) = d.motion(
+        Command::MoveJoints(MoveJoints {
+            beta_mm: q.beta().to_vec(),
+            alpha_rad: short,
+            duration_s: None,
+        }),
+        std::time::Duration::from_secs(30),
+    );
+    assert_eq!(outcome, cannula::server::MotionOutcome::Completed);
+    d.shutdown();
+}

@@ -175,14 +175,7 @@ impl LoopHandle {
             .map_err(|e| ReplyError::refused(format!("{}: {e}", kind_name(kind))))?;
         let plan = JointTrajectory::plan(&start, &target, &p.rates, &p.jerk, duration_s)
             .map_err(|e| ReplyError::refused(e.to_string()))?;
-        p.safety
-            .precheck_joint_path(
-                &p.model,
-                |t| plan.sample(t).joints,
-                plan.duration_s(),
-                &status.commanded_theta[..start.n],
-            )
-            .map_err(|e| refused_motion(kind, &e))?;
+        // The branch walk first: a snap is named as such, not as the margin it passes.
         crate::control::branch_check::precheck_joint_branch(
             &p.model,
             &status.measured,
@@ -191,6 +184,14 @@ impl LoopHandle {
             p.safety.config().reach_tolerance_mm,
         )
         .map_err(|e| ReplyError::refused(format!("{}: {e}; nothing moved", kind_name(kind))))?;
+        p.safety
+            .precheck_joint_path(
+                &p.model,
+                |t| plan.sample(t).joints,
+                plan.duration_s(),
+                &status.commanded_theta[..start.n],
+            )
+            .map_err(|e| refused_motion(kind, &e))?;
         let motion_id = self.motion_id();
         self.send(LoopCommand::MoveJoints {
             motion_id,
