@@ -1,5 +1,6 @@
 //! The control loop's kinematics calls allocate nothing after setup: forward kinematics, the
-//! equilibrium, the Jacobian, a warm inverse kinematics solve, and a cold solve on a built table.
+//! equilibrium, the Jacobian, a warm inverse kinematics solve, and a cold solve on a built table;
+//! the continuation walks, the path-checked solves and the branch search.
 //! Only allocations on the test's own thread count (the harness's threads may allocate while it
 //! runs, e.g. on a loaded machine).
 
@@ -8,7 +9,7 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use cannula::config::Config;
-use cannula::kinematics::{IkOptions, IkTarget, Joints, Model};
+use cannula::kinematics::{IkOptions, IkTarget, Joints, Model, PathOptions};
 
 struct Counting;
 
@@ -55,6 +56,11 @@ fn hot_path_does_not_allocate() {
     let mut q = Joints::new(&[-150.0, -110.0, -70.0], &[0.3, 1.9, -0.7]).unwrap();
     let mut sol = m.forward(&q, None).unwrap();
     let opts = IkOptions::default();
+    let loop_opts = IkOptions::control_loop();
+    let path = PathOptions::default();
+    let home = Joints::new(&[-205.0, -150.0, -125.0], &[0.0, 0.6, -0.5]).unwrap();
+    let home_sol = m.forward(&home, None).unwrap();
+    let mut reached_on_path = 0;
 
     // Sanity: the counter sees allocations.
     set_counting(true);
@@ -77,9 +83,21 @@ fn hot_path_does_not_allocate() {
         let mut clamped = r.joints;
         m.clamp_to_feasible(&mut clamped);
         m.check_joints(&clamped).unwrap();
+        // The loop's continuation-checked solve, and the pre-motion walks and searches.
+        let w = m
+            .inverse_warm_on_path(&target, &q, sol.theta(), &loop_opts, &path)
+            .unwrap();
+        reached_on_path += w.reachable as usize;
         if k % 50 == 0 {
             let c = m.inverse_cold(&target, &table, &opts).unwrap();
-            std::hint::black_box(&c);
+            let walked = m
+                .follow_path(&home, home_sol.theta(), &q, &path, true)
+                .unwrap();
+            let p = m
+                .inverse_on_path(&target, &home, home_sol.theta(), Some(&table), &opts, &path)
+                .unwrap();
+            let b = m.other_branches(&q, sol.theta()).unwrap();
+            std::hint::black_box((&c, &walked, &p, &b));
         }
     }
     set_counting(false);
@@ -89,4 +107,8 @@ fn hot_path_does_not_allocate() {
         "allocations on the hot path"
     );
     assert!(reached > 150, "warm IK reached only {reached} of 200");
+    assert!(
+        reached_on_path > 150,
+        "{reached_on_path} of 200 on the path"
+    );
 }
