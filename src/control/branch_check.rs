@@ -65,7 +65,8 @@ pub fn precheck_joint_branch(
     }
     let shown = model.forward_unchecked(target, None)?;
     let apart = (walk.solution.position() - shown.position()).norm();
-    if !(apart <= tolerance_mm) {
+    // A NaN distance (no shape) is refused too.
+    if apart.is_nan() || apart > tolerance_mm {
         let (a, b) = (walk.solution.position(), shown.position());
         return Err(BranchRefusal::OtherBranch {
             arrive: [a.x, a.y, a.z],
