@@ -175,6 +175,15 @@ impl LoopHandle {
             .map_err(|e| ReplyError::refused(format!("{}: {e}", kind_name(kind))))?;
         let plan = JointTrajectory::plan(&start, &target, &p.rates, &p.jerk, duration_s)
             .map_err(|e| ReplyError::refused(e.to_string()))?;
+        // The branch walk first: a snap is named as such, not as the margin it passes.
+        crate::control::branch_check::precheck_joint_branch(
+            &p.model,
+            &status.measured,
+            &status.measured_theta[..start.n],
+            &target,
+            p.safety.config().reach_tolerance_mm,
+        )
+        .map_err(|e| ReplyError::refused(format!("{}: {e}; nothing moved", kind_name(kind))))?;
         p.safety
             .precheck_joint_path(
                 &p.model,
