@@ -105,6 +105,9 @@ const TUBE_KEYS: &[&str] = &[
     "extension_max_mm",
 ];
 
+/// Longest tube (straight or curved part) the model accepts (mm).
+pub const MAX_TUBE_LENGTH_MM: f64 = 2_000.0;
+
 const MODEL_KEYS: &[&str] = &["equilibrium_tolerance_rad", "equilibrium_max_iterations"];
 
 /// Why a configuration was rejected.
@@ -181,6 +184,14 @@ impl Config {
         if let Err(e) = self.server.validate() {
             return Err(invalid("server".into(), e.to_string()));
         }
+        // `[sim]` is only used by `--sim`, but a bad value must not wait for that run to panic.
+        if let Err(e) = self.sim.validate() {
+            let key = match &e {
+                crate::sim::config::SimConfigError::Invalid { key, .. } => format!("sim.{key}"),
+                _ => "sim".into(),
+            };
+            return Err(invalid(key, e.to_string()));
+        }
         Ok(warnings)
     }
 
@@ -231,6 +242,36 @@ pub fn validate_axes(
                 format!("axes[{i}].tube"),
                 format!("must be between 1 and {tube_count}, got {tube}"),
             ));
+        }
+        // The drive works in 32-bit counts: travel, speed and acceleration must fit.
+        for (what, value) in [("min", a.min), ("max", a.max)] {
+            if a.to_counts(value).is_err() {
+                return Err(invalid(
+                    format!("axes[{i}].{what}_{}", a.kind.unit()),
+                    format!(
+                        "{value} {} is beyond the drive's 32-bit position range at {} counts/{}",
+                        a.kind.unit(),
+                        a.counts_per_unit,
+                        a.kind.unit()
+                    ),
+                ));
+            }
+        }
+        let (velocity, acceleration) = a.count_rate_limits();
+        for (what, counts, unit) in [
+            ("max_velocity", velocity, "s"),
+            ("max_acceleration", acceleration, "s2"),
+        ] {
+            if counts > f64::from(i32::MAX) {
+                return Err(invalid(
+                    format!("axes[{i}].{what}_{}_{unit}", a.kind.unit()),
+                    format!(
+                        "is {counts:e} counts per second, beyond the drive's 32-bit range \
+                         (at most {})",
+                        i32::MAX
+                    ),
+                ));
+            }
         }
         if let Some(j) = axes[..i].iter().position(|b| b.node_id == a.node_id) {
             return Err(invalid(
@@ -379,6 +420,42 @@ pub fn validate_tubes(tubes: &[TubeConfig]) -> Result<Vec<Warning>, ConfigError>
         for (k, v) in non_negative {
             require(v >= 0.0, || key(k), || format!("must be >= 0, got {v}"))?;
         }
+        // Physical ranges: beyond them the number is a typo, and the model (backbone sampling,
+        // recording) would work on it as if it were a real tube.
+        let ranges = [
+            ("outer_diameter_mm", t.outer_diameter_mm, 50.0, "mm"),
+            (
+                "straight_length_mm",
+                t.straight_length_mm,
+                MAX_TUBE_LENGTH_MM,
+                "mm",
+            ),
+            (
+                "curved_length_mm",
+                t.curved_length_mm,
+                MAX_TUBE_LENGTH_MM,
+                "mm",
+            ),
+            ("precurvature_per_mm", t.precurvature_per_mm, 1.0, "/mm"),
+            ("youngs_modulus_gpa", t.youngs_modulus_gpa, 1_000.0, "GPa"),
+        ];
+        for (k, v, max, unit) in ranges {
+            require(
+                v <= max,
+                || key(k),
+                || format!("must be at most {max} {unit}, got {v}"),
+            )?;
+        }
+        require(
+            t.extension_min_mm >= -MAX_TUBE_LENGTH_MM,
+            || key("extension_min_mm"),
+            || {
+                format!(
+                    "must be at least -{MAX_TUBE_LENGTH_MM} mm, got {}",
+                    t.extension_min_mm
+                )
+            },
+        )?;
         require(
             t.inner_diameter_mm < t.outer_diameter_mm,
             || key("inner_diameter_mm"),

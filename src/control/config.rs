@@ -73,8 +73,14 @@ pub struct ControlConfig {
     pub settle_timeout_ms: u64,
     /// Jogs stop when not renewed within this time (ms), also inside the loop.
     pub jog_timeout_ms: u64,
-    /// This many missed deadlines in a row are a fault.
+    /// This many missed deadlines in a row are a fault (1-10000).
     pub max_consecutive_overruns: u32,
+    /// Slowest tip or extension speed a motion may ask for (mm/s): slower would last for ages.
+    pub min_speed_mm_s: f64,
+    /// Slowest rotation speed a jog may ask for (rad/s).
+    pub min_speed_rad_s: f64,
+    /// Longest a planned motion (`move_tip`, `move_joints`, `home`) may take (s).
+    pub max_motion_duration_s: f64,
     /// Home configuration: tube extensions (mm, innermost first) ...
     pub home_beta_mm: Option<Vec<f64>>,
     /// ... and rotations (rad).
@@ -98,6 +104,9 @@ impl Default for ControlConfig {
             settle_timeout_ms: 1_000,
             jog_timeout_ms: 200,
             max_consecutive_overruns: 10,
+            min_speed_mm_s: 0.01,
+            min_speed_rad_s: 0.001,
+            max_motion_duration_s: 600.0,
             home_beta_mm: None,
             home_alpha_rad: None,
         }
@@ -123,30 +132,52 @@ impl Default for RecordingConfig {
     }
 }
 
-fn positive(key: &str, v: f64) -> Result<(), String> {
-    if v.is_finite() && v > 0.0 {
+/// `v` in `(0, max]` (a physical range: beyond it the value is a typo, not a setting).
+fn positive_at_most(key: &str, v: f64, max: f64, unit: &str) -> Result<(), String> {
+    if v.is_finite() && v > 0.0 && v <= max {
         Ok(())
     } else {
-        Err(format!("{key} must be a positive number, got {v}"))
+        Err(format!("{key} must lie in (0, {max}] {unit}, got {v}"))
+    }
+}
+
+/// An integer in `min..=max`.
+fn within(key: &str, v: u64, min: u64, max: u64, unit: &str) -> Result<(), String> {
+    if (min..=max).contains(&v) {
+        Ok(())
+    } else {
+        Err(format!("{key} must lie in {min}..={max} {unit}, got {v}"))
     }
 }
 
 impl BusConfig {
     pub fn validate(&self) -> Result<(), String> {
-        positive("bus.bitrate", f64::from(self.bitrate))?;
+        // Classical CAN runs at most 1 Mbit/s; CAN FD data phases reach 8 Mbit/s.
+        within(
+            "bus.bitrate",
+            u64::from(self.bitrate),
+            10_000,
+            8_000_000,
+            "bit/s",
+        )?;
         if !(self.load_ceiling > 0.0 && self.load_ceiling <= 1.0) {
             return Err(format!(
                 "bus.load_ceiling must be in (0, 1], got {}",
                 self.load_ceiling
             ));
         }
+        // Heartbeat times go to 16-bit objects (0x1017, 0x1016) in ms.
         for (key, v) in [
             ("bus.drive_heartbeat_ms", self.drive_heartbeat_ms),
             ("bus.heartbeat_timeout_ms", self.heartbeat_timeout_ms),
+        ] {
+            within(key, v, 1, u64::from(u16::MAX), "ms")?;
+        }
+        for (key, v) in [
             ("bus.boot_timeout_ms", self.boot_timeout_ms),
             ("bus.enable_timeout_ms", self.enable_timeout_ms),
         ] {
-            positive(key, v as f64)?;
+            within(key, v, 1, 600_000, "ms")?;
         }
         if self.heartbeat_timeout_ms <= self.drive_heartbeat_ms {
             return Err(format!(
@@ -172,30 +203,70 @@ impl ControlConfig {
                 self.fifo_priority
             ));
         }
-        for (key, v) in [
-            ("control.tip_speed_mm_s", self.tip_speed_mm_s),
-            ("control.max_tip_speed_mm_s", self.max_tip_speed_mm_s),
+        for (key, v, max, unit) in [
+            (
+                "control.tip_speed_mm_s",
+                self.tip_speed_mm_s,
+                1_000.0,
+                "mm/s",
+            ),
+            (
+                "control.max_tip_speed_mm_s",
+                self.max_tip_speed_mm_s,
+                1_000.0,
+                "mm/s",
+            ),
             (
                 "control.tip_acceleration_mm_s2",
                 self.tip_acceleration_mm_s2,
+                100_000.0,
+                "mm/s^2",
             ),
             (
                 "control.orientation_mm_per_rad",
                 self.orientation_mm_per_rad,
+                1_000.0,
+                "mm/rad",
             ),
-            ("control.jerk_per_s", self.jerk_per_s),
-            ("control.arrival_tolerance_mm", self.arrival_tolerance_mm),
+            ("control.jerk_per_s", self.jerk_per_s, 10_000.0, "1/s"),
+            (
+                "control.arrival_tolerance_mm",
+                self.arrival_tolerance_mm,
+                10.0,
+                "mm",
+            ),
             (
                 "control.arrival_tolerance_joint",
                 self.arrival_tolerance_joint,
+                1.0,
+                "mm or rad",
+            ),
+            ("control.min_speed_mm_s", self.min_speed_mm_s, 1.0, "mm/s"),
+            (
+                "control.min_speed_rad_s",
+                self.min_speed_rad_s,
+                0.1,
+                "rad/s",
+            ),
+            (
+                "control.max_motion_duration_s",
+                self.max_motion_duration_s,
+                86_400.0,
+                "s",
             ),
         ] {
-            positive(key, v)?;
+            positive_at_most(key, v, max, unit)?;
         }
         if self.tip_speed_mm_s > self.max_tip_speed_mm_s {
             return Err(format!(
                 "control.tip_speed_mm_s ({}) is above control.max_tip_speed_mm_s ({})",
                 self.tip_speed_mm_s, self.max_tip_speed_mm_s
+            ));
+        }
+        if self.tip_speed_mm_s < self.min_speed_mm_s {
+            return Err(format!(
+                "control.tip_speed_mm_s ({}) is below control.min_speed_mm_s ({})",
+                self.tip_speed_mm_s, self.min_speed_mm_s
             ));
         }
         if !(self.rate_fraction > 0.0 && self.rate_fraction <= 1.0) {
@@ -204,12 +275,28 @@ impl ControlConfig {
                 self.rate_fraction
             ));
         }
-        for (key, v) in [
-            ("control.settle_timeout_ms", self.settle_timeout_ms),
-            ("control.jog_timeout_ms", self.jog_timeout_ms),
-        ] {
-            positive(key, v as f64)?;
-        }
+        within(
+            "control.settle_timeout_ms",
+            self.settle_timeout_ms,
+            1,
+            600_000,
+            "ms",
+        )?;
+        within(
+            "control.jog_timeout_ms",
+            self.jog_timeout_ms,
+            1,
+            10_000,
+            "ms",
+        )?;
+        // 0 would fault on the first late cycle; beyond 10 000 a stalled loop goes unnoticed.
+        within(
+            "control.max_consecutive_overruns",
+            u64::from(self.max_consecutive_overruns),
+            1,
+            10_000,
+            "cycles",
+        )?;
         for (key, home) in [
             ("control.home_beta_mm", &self.home_beta_mm),
             ("control.home_alpha_rad", &self.home_alpha_rad),
@@ -221,8 +308,10 @@ impl ControlConfig {
                         values.len()
                     ));
                 }
-                if let Some(v) = values.iter().find(|v| !v.is_finite()) {
-                    return Err(format!("{key} must hold finite numbers, got {v}"));
+                if let Some(v) = values.iter().find(|v| !(v.is_finite() && v.abs() <= 1e4)) {
+                    return Err(format!(
+                        "{key} must hold numbers within [-10000, 10000], got {v}"
+                    ));
                 }
             }
         }

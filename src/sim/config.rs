@@ -91,8 +91,8 @@ impl FaultSpec {
             _ => return Err(err("unknown kind")),
         };
         let at_s: f64 = at.trim().parse().map_err(|_| err("time is not a number"))?;
-        if !(at_s.is_finite() && at_s >= 0.0) {
-            return Err(err("time must be zero or positive"));
+        if !(at_s.is_finite() && (0.0..=1e6).contains(&at_s)) {
+            return Err(err("time must be within 0-1000000 s"));
         }
         Ok(FaultSpec {
             node,
@@ -156,8 +156,9 @@ impl SimSettings {
             value: value.to_string(),
             rule,
         };
-        if !(self.lag_ms.is_finite() && self.lag_ms >= 0.0) {
-            return Err(bad("lag_ms", &self.lag_ms, "must be zero or positive"));
+        // Upper bounds keep every value inside what a `Duration` and a bench drive can mean.
+        if !(self.lag_ms.is_finite() && (0.0..=10_000.0).contains(&self.lag_ms)) {
+            return Err(bad("lag_ms", &self.lag_ms, "must be within 0-10000 ms"));
         }
         if !(10..=10_000).contains(&self.step_us) {
             return Err(bad("step_us", &self.step_us, "must be within 10-10000 µs"));
@@ -165,16 +166,25 @@ impl SimSettings {
         if !(self.drop_rate.is_finite() && (0.0..=1.0).contains(&self.drop_rate)) {
             return Err(bad("drop_rate", &self.drop_rate, "must be within 0-1"));
         }
-        if !(self.response_delay_ms.is_finite() && self.response_delay_ms >= 0.0) {
+        if !(self.response_delay_ms.is_finite()
+            && (0.0..=10_000.0).contains(&self.response_delay_ms))
+        {
             return Err(bad(
                 "response_delay_ms",
                 &self.response_delay_ms,
-                "must be zero or positive",
+                "must be within 0-10000 ms",
+            ));
+        }
+        if self.device_name.len() > 255 {
+            return Err(bad(
+                "device_name",
+                &self.device_name.len(),
+                "must be at most 255 bytes",
             ));
         }
         for f in &self.faults {
-            if !(f.at_s.is_finite() && f.at_s >= 0.0) {
-                return Err(bad("faults.at_s", &f.at_s, "must be zero or positive"));
+            if !(f.at_s.is_finite() && (0.0..=1e6).contains(&f.at_s)) {
+                return Err(bad("faults.at_s", &f.at_s, "must be within 0-1000000 s"));
             }
         }
         Ok(())
