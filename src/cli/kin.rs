@@ -147,6 +147,73 @@ fn error_line(e: anyhow::Error) -> String {
     serde_json::json!({ "error": format!("{e:#}") }).to_string()
 }
 
+/// The JSON of an output line, or an error when any number in it is not finite (JSON would
+/// print `null`, which a reader could take for a missing value next to `"stable": true`).
+fn finite_line(out: &impl Serialize) -> anyhow::Result<String> {
+    let value = serde_json::to_value(out)?;
+    if let Some(path) = first_null(&value, String::new()) {
+        anyhow::bail!(
+            "the model gives a non-finite {path} here: the input is outside what it can evaluate"
+        );
+    }
+    Ok(serde_json::to_string(&value)?)
+}
+
+/// Where the first `null` is (output structs skip their absent options, so a `null` is a
+/// NaN or an infinity).
+fn first_null(value: &serde_json::Value, path: String) -> Option<String> {
+    use serde_json::Value;
+    match value {
+        Value::Null => Some(path),
+        Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .find_map(|(i, v)| first_null(v, format!("{path}[{i}]"))),
+        Value::Object(map) => map.iter().find_map(|(k, v)| {
+            let p = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            first_null(v, p)
+        }),
+        _ => None,
+    }
+}
+
+/// Calls `answer` for every non-empty line and writes its output line. A line that is not
+/// UTF-8 gets an error line of its own; the stream goes on.
+fn each_line(
+    mut input: impl BufRead,
+    out: &mut impl Write,
+    mut answer: impl FnMut(&str) -> String,
+) -> std::io::Result<()> {
+    let mut bytes = Vec::new();
+    let mut number = 0usize;
+    loop {
+        bytes.clear();
+        if input.read_until(b'\n', &mut bytes)? == 0 {
+            return Ok(());
+        }
+        number += 1;
+        let line = match std::str::from_utf8(&bytes) {
+            Ok(text) => answer_or_skip(text, &mut answer),
+            Err(e) => Some(error_line(anyhow::anyhow!(
+                "input line {number} is not valid UTF-8 (invalid byte at offset {})",
+                e.valid_up_to()
+            ))),
+        };
+        if let Some(line) = line {
+            writeln!(out, "{line}")?;
+        }
+    }
+}
+
+fn answer_or_skip(text: &str, answer: &mut impl FnMut(&str) -> String) -> Option<String> {
+    let text = text.trim_end_matches(['\n', '\r']);
+    (!text.trim().is_empty()).then(|| answer(text))
+}
+
 /// The output line for one `fk` input line.
 pub fn fk_line(model: &Model, line: &str) -> String {
     match fk_value(model, line) {
@@ -158,6 +225,13 @@ pub fn fk_line(model: &Model, line: &str) -> String {
 fn fk_value(model: &Model, line: &str) -> anyhow::Result<String> {
     let req: FkRequest = serde_json::from_str(line).context("bad input line")?;
     let q = Joints::new(&req.beta_mm, &req.alpha_rad)?;
+    if let Some(theta) = &req.theta_init_rad {
+        if let Some((i, v)) = theta.iter().enumerate().find(|(_, v)| {
+            !(v.is_finite() && v.abs() <= crate::kinematics::joints::MAX_JOINT_VALUE)
+        }) {
+            anyhow::bail!("theta_init_rad[{i}] = {v} is outside [-10000, 10000] rad");
+        }
+    }
     let sol = model.forward(&q, req.theta_init_rad.as_deref())?;
     let backbone_mm = match req.backbone_step_mm {
         None => None,
@@ -187,19 +261,12 @@ fn fk_value(model: &Model, line: &str) -> anyhow::Result<String> {
         strain_ok: sol.strain_ok,
         backbone_mm,
     };
-    Ok(serde_json::to_string(&out)?)
+    finite_line(&out)
 }
 
 /// Runs `fk` over every line of `input`.
 pub fn run_fk(model: &Model, input: impl BufRead, out: &mut impl Write) -> std::io::Result<()> {
-    for line in input.lines() {
-        let line = line?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        writeln!(out, "{}", fk_line(model, &line))?;
-    }
-    Ok(())
+    each_line(input, out, |line| fk_line(model, line))
 }
 
 /// One `ik` input line.
@@ -297,7 +364,6 @@ impl<'m> IkSession<'m> {
             }
             (None, None) => self.cold(&target, &options)?,
         };
-        self.last = Some(result);
         let out = IkOut {
             beta_mm: result.joints.beta(),
             alpha_rad: result.joints.alpha(),
@@ -309,7 +375,10 @@ impl<'m> IkSession<'m> {
             iterations: result.iterations,
             tip: tip_out(&result.solution),
         };
-        Ok(serde_json::to_string(&out)?)
+        let line = finite_line(&out)?;
+        // Only a finite answer warm-starts the next line.
+        self.last = Some(result);
+        Ok(line)
     }
 }
 
@@ -327,14 +396,7 @@ fn better(a: IkResult, b: IkResult) -> IkResult {
 /// Runs `ik` over every line of `input`.
 pub fn run_ik(model: &Model, input: impl BufRead, out: &mut impl Write) -> std::io::Result<()> {
     let mut session = IkSession::new(model);
-    for line in input.lines() {
-        let line = line?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        writeln!(out, "{}", session.line(&line))?;
-    }
-    Ok(())
+    each_line(input, out, |line| session.line(line))
 }
 
 /// The design check as a table for people.

@@ -17,7 +17,7 @@ use super::config::ControlConfig;
 use super::cycle::{ring_pair, ControlCycle, CycleSetup, CycleTiming};
 use super::handle::{LoopHandle, Planning};
 use super::rt::{acquire_realtime, monotonic_ns, PeriodicTimer, RtRequest};
-use super::safety::Safety;
+use super::safety::{Safety, StageTravel};
 use super::tip_path::{JointRateLimits, MAX_JOINTS};
 use crate::can::{Bus, BusSpec};
 use crate::cia402::AxisConfig;
@@ -112,7 +112,7 @@ impl Daemon {
         let n = model.tube_count();
         let axes = loop_axes(config)?;
         let home = home_joints(&model, &config.control)?;
-        let safety = Safety::new(config.safety);
+        let safety = Safety::new(config.safety).with_stage_travel(StageTravel::from_axes(&axes));
         let rates = JointRateLimits::from_axes(&axes, config.control.rate_fraction, n);
         let mut jerk = [1.0; MAX_JOINTS];
         for (jerk, acceleration) in jerk.iter_mut().zip(&rates.acceleration).take(2 * n) {

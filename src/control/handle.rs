@@ -170,11 +170,28 @@ impl LoopHandle {
         let status = self.status_now()?;
         ready_for_motion(&status, kind != MotionKind::Home)?;
         let start = status.commanded;
-        p.model
-            .check_joints(&target)
-            .map_err(|e| ReplyError::refused(format!("{}: {e}", kind_name(kind))))?;
+        let name = kind_name(kind);
+        p.safety
+            .check_joint_target(&p.model, &target)
+            .map_err(|v| ReplyError::refused(format!("{name}: the target: {v}; nothing moved")))?;
+        let longest = p.control.max_motion_duration_s;
+        if let Some(d) = duration_s {
+            if d > longest {
+                return Err(ReplyError::refused(format!(
+                    "{name}.duration_s {d:e} s is above control.max_motion_duration_s \
+                     ({longest} s); nothing moved"
+                )));
+            }
+        }
         let plan = JointTrajectory::plan(&start, &target, &p.rates, &p.jerk, duration_s)
-            .map_err(|e| ReplyError::refused(e.to_string()))?;
+            .map_err(|e| ReplyError::refused(format!("{e}; nothing moved")))?;
+        if plan.duration_s().is_nan() || plan.duration_s() > longest {
+            return Err(ReplyError::refused(format!(
+                "{name}: the motion would take {:.1} s within the stages' limits, above \
+                 control.max_motion_duration_s ({longest} s); nothing moved",
+                plan.duration_s()
+            )));
+        }
         p.safety
             .precheck_joint_path(
                 &p.model,
@@ -199,8 +216,16 @@ impl LoopHandle {
         let speed = m.speed_mm_s.unwrap_or(p.control.tip_speed_mm_s);
         if speed > p.control.max_tip_speed_mm_s {
             return Err(ReplyError::refused(format!(
-                "move_tip.speed_mm_s {speed} is above the configured maximum {}",
+                "move_tip.speed_mm_s {speed:e} is above the configured maximum {} mm/s \
+                 (control.max_tip_speed_mm_s); nothing moved",
                 p.control.max_tip_speed_mm_s
+            )));
+        }
+        if speed.is_nan() || speed < p.control.min_speed_mm_s {
+            return Err(ReplyError::refused(format!(
+                "move_tip.speed_mm_s {speed:e} is below the minimum {} mm/s \
+                 (control.min_speed_mm_s); nothing moved",
+                p.control.min_speed_mm_s
             )));
         }
         let status = self.status_now()?;
@@ -213,6 +238,15 @@ impl LoopHandle {
             &target,
             p.control.orientation_mm_per_rad,
         );
+        // Cruise plus a ramp up and down: the path's duration at this speed.
+        let seconds = path.metric_length_mm() / speed + speed / p.control.tip_acceleration_mm_s2;
+        let longest = p.control.max_motion_duration_s;
+        if seconds.is_nan() || seconds > longest {
+            return Err(ReplyError::refused(format!(
+                "move_tip: the path would take {seconds:.1} s at speed_mm_s {speed}, above \
+                 control.max_motion_duration_s ({longest} s); nothing moved"
+            )));
+        }
         let start = status.commanded;
         let shared = self.shared.clone();
         // Walking the path with IK takes a few ms for a long path: keep it off the runtime.
@@ -244,33 +278,7 @@ impl LoopHandle {
 
     async fn jog(&self, origin: Origin, jog: &Jog) -> Result<Outcome, ReplyError> {
         let p = &self.shared.planning;
-        let n = p.model.tube_count();
-        let velocity = match jog {
-            Jog::Tip { velocity_mm_s } => {
-                let speed = Vector3::from(*velocity_mm_s).norm();
-                if speed > p.control.max_tip_speed_mm_s {
-                    return Err(ReplyError::refused(format!(
-                        "jog.velocity_mm_s: {speed:.3} mm/s is above the configured maximum {}",
-                        p.control.max_tip_speed_mm_s
-                    )));
-                }
-                JogVelocity::Tip(*velocity_mm_s)
-            }
-            Jog::Joints {
-                beta_mm_s,
-                alpha_rad_s,
-            } => {
-                if beta_mm_s.len() != n || alpha_rad_s.len() != n {
-                    return Err(ReplyError::refused(format!(
-                        "jog: beta_mm_s and alpha_rad_s need {n} values each"
-                    )));
-                }
-                let mut v = [0.0; MAX_JOINTS];
-                v[..n].copy_from_slice(beta_mm_s);
-                v[n..2 * n].copy_from_slice(alpha_rad_s);
-                JogVelocity::Joints(v)
-            }
-        };
+        let velocity = jog_velocity(p, jog)?;
         let renewing = {
             let owner = *self.shared.jog.lock().unwrap();
             let status = self.status_now()?;
@@ -283,12 +291,31 @@ impl LoopHandle {
                 _ => None,
             }
         };
+        let status = self.status_now()?;
+        if renewing.is_none() {
+            ready_for_motion(&status, true)?;
+        }
+        // Where the loop can take the jog before it is renewed (each renewal is checked
+        // again): checked whole, as the loop will check it every cycle.
+        let shared = self.shared.clone();
+        let checked =
+            tokio::task::spawn_blocking(move || precheck_jog(&shared.planning, &status, &velocity))
+                .await
+                .map_err(|e| ReplyError::internal(format!("the jog check failed: {e}")))?;
+        if let Err(refusal) = checked {
+            return Err(match renewing {
+                Some(motion_id) => {
+                    // The jog in progress would go on until its deadman: brake it now.
+                    *self.shared.jog.lock().unwrap() = None;
+                    let _ = self.send(LoopCommand::StopJog { motion_id }).await;
+                    ReplyError::refused(format!("jog: {refusal}; the jog stops"))
+                }
+                None => refused_motion(MotionKind::Jog, &refusal),
+            });
+        }
         let motion_id = match renewing {
             Some(id) => id,
-            None => {
-                ready_for_motion(&self.status_now()?, true)?;
-                self.motion_id()
-            }
+            None => self.motion_id(),
         };
         self.send(LoopCommand::Jog {
             motion_id,
@@ -297,6 +324,115 @@ impl LoopHandle {
         .await?;
         *self.shared.jog.lock().unwrap() = Some((origin.connection, motion_id));
         Ok(Outcome::MotionStarted { motion_id })
+    }
+}
+
+/// A jog's velocity, refused (naming the field and the limit) when a component is above its
+/// stage's velocity limit (tip: `control.max_tip_speed_mm_s`) or, when not zero, below the
+/// minimum speed. Refused rather than clamped, so that the operator's number is never
+/// silently replaced.
+fn jog_velocity(p: &Planning, jog: &Jog) -> Result<JogVelocity, ReplyError> {
+    let n = p.model.tube_count();
+    let c = &p.control;
+    match jog {
+        Jog::Tip { velocity_mm_s } => {
+            let v = Vector3::from(*velocity_mm_s);
+            // Scaled first: the norm of [1e300, 1e300, 0] would overflow.
+            let scale = v.amax();
+            let speed = if scale > 0.0 {
+                scale * (v / scale).norm()
+            } else {
+                0.0
+            };
+            if speed > c.max_tip_speed_mm_s {
+                return Err(ReplyError::refused(format!(
+                    "jog.tip_velocity_mm_s: {speed:e} mm/s is above the configured maximum {} \
+                     mm/s (control.max_tip_speed_mm_s); nothing moved",
+                    c.max_tip_speed_mm_s
+                )));
+            }
+            if speed > 0.0 && speed < c.min_speed_mm_s {
+                return Err(ReplyError::refused(format!(
+                    "jog.tip_velocity_mm_s: {speed:e} mm/s is below the minimum {} mm/s \
+                     (control.min_speed_mm_s); nothing moved",
+                    c.min_speed_mm_s
+                )));
+            }
+            Ok(JogVelocity::Tip(*velocity_mm_s))
+        }
+        Jog::Joints {
+            beta_mm_s,
+            alpha_rad_s,
+        } => {
+            if beta_mm_s.len() != n || alpha_rad_s.len() != n {
+                return Err(ReplyError::refused(format!(
+                    "jog: beta_mm_s and alpha_rad_s need {n} values each"
+                )));
+            }
+            let mut v = [0.0; MAX_JOINTS];
+            v[..n].copy_from_slice(beta_mm_s);
+            v[n..2 * n].copy_from_slice(alpha_rad_s);
+            for (j, &value) in v.iter().enumerate().take(2 * n) {
+                let (field, index, unit, min) = if j < n {
+                    ("beta_mm_s", j, "mm/s", c.min_speed_mm_s)
+                } else {
+                    ("alpha_rad_s", j - n, "rad/s", c.min_speed_rad_s)
+                };
+                let limit = p.rates.velocity[j];
+                if value.abs() > limit {
+                    return Err(ReplyError::refused(format!(
+                        "jog.{field}[{index}]: {value:e} {unit} is beyond the stage's velocity \
+                         limit {limit} {unit} (its max_velocity times control.rate_fraction); \
+                         nothing moved"
+                    )));
+                }
+                if value != 0.0 && value.abs() < min {
+                    return Err(ReplyError::refused(format!(
+                        "jog.{field}[{index}]: {value:e} {unit} is below the minimum {min} \
+                         {unit} (control.min_speed_{}); nothing moved",
+                        &unit.replace('/', "_")
+                    )));
+                }
+            }
+            Ok(JogVelocity::Joints(v))
+        }
+    }
+}
+
+/// Margin on a jog's horizon for the status the check starts from being a few cycles old
+/// and for the command's way to the loop.
+const JOG_HORIZON_MARGIN_S: f64 = 0.05;
+
+/// The jog over the longest it can run unrenewed (the loop's deadman, a margin, braking).
+fn precheck_jog(p: &Planning, status: &LoopStatus, velocity: &JogVelocity) -> Result<(), Refusal> {
+    let n = status.commanded.n;
+    let deadman_s = p.control.jog_timeout_ms as f64 * 1e-3 + JOG_HORIZON_MARGIN_S;
+    let theta = &status.commanded_theta[..n];
+    match velocity {
+        JogVelocity::Joints(v) => {
+            // Braking ramps every joint down together in the slowest joint's time.
+            let brake_s = (0..2 * n)
+                .map(|j| v[j].abs() / p.rates.acceleration[j])
+                .fold(0.0, f64::max);
+            let horizon_s = deadman_s + 0.5 * brake_s;
+            p.safety
+                .precheck_jog_joints(&p.model, &status.commanded, theta, v, horizon_s)
+        }
+        JogVelocity::Tip(v) => {
+            let v = Vector3::from(*v);
+            // The joint speeds behind a tip speed are not known here: brake at the tip's
+            // acceleration.
+            let brake_s = v.norm() / p.control.tip_acceleration_mm_s2;
+            p.safety.precheck_jog_tip(
+                &p.model,
+                &status.commanded,
+                theta,
+                &status.commanded_tip_position_mm,
+                &v,
+                deadman_s + 0.5 * brake_s,
+                &IkOptions::control_loop(),
+            )
+        }
     }
 }
 

@@ -29,8 +29,13 @@ pub enum JointMoveError {
     },
     #[error("move_joints: duration_s must be positive and finite, got {0}")]
     BadDuration(f64),
-    #[error("move_joints: the trajectory generator refused the move: {0}")]
-    Planner(String),
+    /// The trajectory library found no trajectory; its own report (kilobytes of internals)
+    /// goes to the debug log, not to the operator.
+    #[error(
+        "move_joints: no trajectory within the stages' velocity, acceleration and jerk limits \
+         reaches the target (and lasts duration_s, when given)"
+    )]
+    Planner,
 }
 
 /// A planned joint trajectory from rest to rest.
@@ -103,8 +108,14 @@ impl JointTrajectory {
                 trajectory,
                 n_tubes: n,
             }),
-            Ok(other) => Err(JointMoveError::Planner(format!("{other:?}"))),
-            Err(e) => Err(JointMoveError::Planner(e.to_string())),
+            Ok(other) => {
+                tracing::debug!(result = ?other, "the joint trajectory was not planned");
+                Err(JointMoveError::Planner)
+            }
+            Err(e) => {
+                tracing::debug!(error = %e, "the joint trajectory was not planned");
+                Err(JointMoveError::Planner)
+            }
         }
     }
 

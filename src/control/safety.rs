@@ -11,7 +11,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::tip_path::TipPath;
+use super::tip_path::{TipPath, MAX_JOINTS};
+use crate::cia402::AxisConfig;
 use crate::kinematics::{
     ForwardSolution, IkOptions, Joints, KinError, LimitError, Model, MAX_TUBES,
 };
@@ -56,21 +57,32 @@ impl Default for SafetyConfig {
 impl SafetyConfig {
     /// Checks the values, naming the `[safety]` key that is wrong.
     pub fn validate(&self) -> Result<(), String> {
-        let positive = [
+        // Each margin in (0, max]: beyond the maximum it is a typo (and the precheck's point
+        // count would not fit in memory or time).
+        let ranges = [
             (
                 "min_stability_margin_nmm_per_rad",
                 self.min_stability_margin_nmm_per_rad,
+                1e6,
+                "N mm/rad",
             ),
-            ("following_error_mm", self.following_error_mm),
-            ("following_error_rad", self.following_error_rad),
-            ("ik_divergence_mm", self.ik_divergence_mm),
-            ("precheck_points_per_mm", self.precheck_points_per_mm),
-            ("reach_tolerance_mm", self.reach_tolerance_mm),
-            ("reach_tolerance_rad", self.reach_tolerance_rad),
+            ("following_error_mm", self.following_error_mm, 100.0, "mm"),
+            ("following_error_rad", self.following_error_rad, 10.0, "rad"),
+            ("ik_divergence_mm", self.ik_divergence_mm, 10.0, "mm"),
+            (
+                "precheck_points_per_mm",
+                self.precheck_points_per_mm,
+                1_000.0,
+                "points/mm",
+            ),
+            ("reach_tolerance_mm", self.reach_tolerance_mm, 10.0, "mm"),
+            ("reach_tolerance_rad", self.reach_tolerance_rad, 1.0, "rad"),
         ];
-        for (key, v) in positive {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("safety.{key} must be a positive number, got {v}"));
+        for (key, v, max, unit) in ranges {
+            if !(v.is_finite() && v > 0.0 && v <= max) {
+                return Err(format!(
+                    "safety.{key} must lie in (0, {max}] {unit}, got {v}"
+                ));
             }
         }
         if !(self.strain_fraction > 0.0 && self.strain_fraction <= 1.0) {
@@ -105,6 +117,18 @@ pub enum Violation {
          the tubes are close to snapping"
     )]
     Stability { margin: f64, min: f64 },
+    #[error(
+        "joint {joint} ({name}) would be at {value:.4} {unit}, outside its stage's travel \
+         [{min:.4}, {max:.4}] {unit}"
+    )]
+    StageTravel {
+        joint: usize,
+        name: &'static str,
+        value: f64,
+        min: f64,
+        max: f64,
+        unit: &'static str,
+    },
     #[error(
         "joint {joint} ({name}) follows {error:.4} {unit} behind its target, over {allowed:.4}"
     )]
@@ -141,15 +165,169 @@ pub enum Refusal {
     },
 }
 
+/// Each stage's travel in loop order (mm or rad), from `[[axes]]`: the cycle faults on a
+/// command outside it, so every motion is checked against it before it starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StageTravel {
+    min: [f64; MAX_JOINTS],
+    max: [f64; MAX_JOINTS],
+}
+
+impl StageTravel {
+    /// From the stages in loop order (extensions of tubes 1..n, then rotations).
+    pub fn from_axes(axes: &[AxisConfig]) -> StageTravel {
+        let mut travel = StageTravel {
+            min: [f64::NEG_INFINITY; MAX_JOINTS],
+            max: [f64::INFINITY; MAX_JOINTS],
+        };
+        for (j, axis) in axes.iter().enumerate().take(MAX_JOINTS) {
+            travel.min[j] = axis.min;
+            travel.max[j] = axis.max;
+        }
+        travel
+    }
+}
+
 /// The checks, with the margins they use.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Safety {
     config: SafetyConfig,
+    stages: Option<StageTravel>,
 }
 
 impl Safety {
     pub fn new(config: SafetyConfig) -> Safety {
-        Safety { config }
+        Safety {
+            config,
+            stages: None,
+        }
+    }
+
+    /// The same checks, with the stages' travel added to the motion prechecks.
+    pub fn with_stage_travel(self, stages: StageTravel) -> Safety {
+        Safety {
+            stages: Some(stages),
+            ..self
+        }
+    }
+
+    /// Every joint inside its stage's travel (always true without `[[axes]]`).
+    pub fn check_stage_travel(&self, joints: &Joints) -> Result<(), Violation> {
+        let Some(stages) = &self.stages else {
+            return Ok(());
+        };
+        let n = joints.n;
+        for j in 0..2 * n {
+            let value = joints.joint(j);
+            if !(value >= stages.min[j] && value <= stages.max[j]) {
+                let (name, unit) = if j < n {
+                    ("extension", "mm")
+                } else {
+                    ("rotation", "rad")
+                };
+                return Err(Violation::StageTravel {
+                    joint: j,
+                    name,
+                    value,
+                    min: stages.min[j],
+                    max: stages.max[j],
+                    unit,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Everything a cycle checks on a configuration: stage travel, then limits, strain and
+    /// stability.
+    pub fn check_whole(
+        &self,
+        model: &Model,
+        joints: &Joints,
+        solution: &ForwardSolution,
+    ) -> Result<(), Violation> {
+        self.check_stage_travel(joints)?;
+        self.check_configuration(model, joints, solution)
+    }
+
+    /// The end of a joint-space motion: model limits (travel, telescoping) and stage travel.
+    /// A joint-space line between two such points stays inside both (convex sets), so the
+    /// path check only needs strain and stability.
+    pub fn check_joint_target(&self, model: &Model, target: &Joints) -> Result<(), Violation> {
+        match model.check_joints(target) {
+            Ok(()) => {}
+            Err(KinError::Limit(limit)) => return Err(Violation::Limit(limit)),
+            // Joints::new and the planner only build joints of the model's shape.
+            Err(_) => {}
+        }
+        self.check_stage_travel(target)
+    }
+
+    /// A jog from `start` at joint velocity `velocity` (loop order), over `horizon_s`: the
+    /// most the loop moves before the jog's deadman (plus braking) unless it is renewed, and
+    /// each renewal is checked again. Samples the line as the loop clamps it to the feasible
+    /// set and checks every cycle check on each sample.
+    pub fn precheck_jog_joints(
+        &self,
+        model: &Model,
+        start: &Joints,
+        start_theta: &[f64],
+        velocity: &[f64; MAX_JOINTS],
+        horizon_s: f64,
+    ) -> Result<(), Refusal> {
+        let points = 10usize;
+        let mut theta = [0.0; MAX_TUBES];
+        theta[..start_theta.len()].copy_from_slice(start_theta);
+        for k in 1..=points {
+            let s = k as f64 / points as f64;
+            let mut q = *start;
+            for j in 0..2 * start.n {
+                q.set_joint(j, start.joint(j) + velocity[j] * horizon_s * s);
+            }
+            model.clamp_to_feasible(&mut q);
+            let solution = model
+                .forward(&q, Some(&theta[..q.n]))
+                .map_err(|source| Refusal::Kinematics { s, source })?;
+            self.check_whole(model, &q, &solution)
+                .map_err(|violation| Refusal::PathUnsafe { s, violation })?;
+            theta[..q.n].copy_from_slice(solution.theta());
+        }
+        Ok(())
+    }
+
+    /// A tip jog from `start` (tip at `tip_mm`) at `velocity_mm_s` over `horizon_s`, followed
+    /// with warm IK as the loop does, every cycle check on each sample.
+    #[allow(clippy::too_many_arguments)]
+    pub fn precheck_jog_tip(
+        &self,
+        model: &Model,
+        start: &Joints,
+        start_theta: &[f64],
+        tip_mm: &nalgebra::Vector3<f64>,
+        velocity_mm_s: &nalgebra::Vector3<f64>,
+        horizon_s: f64,
+        ik_options: &IkOptions,
+    ) -> Result<(), Refusal> {
+        let points = 10usize;
+        let mut joints = *start;
+        let mut theta = [0.0; MAX_TUBES];
+        theta[..start_theta.len()].copy_from_slice(start_theta);
+        for k in 1..=points {
+            let s = k as f64 / points as f64;
+            let target = crate::kinematics::IkTarget {
+                position_mm: tip_mm + velocity_mm_s * (horizon_s * s),
+                direction: None,
+                roll_rad: None,
+            };
+            let ik = model
+                .inverse(&target, &joints, Some(&theta[..joints.n]), ik_options)
+                .map_err(|source| Refusal::Kinematics { s, source })?;
+            self.check_whole(model, &ik.joints, &ik.solution)
+                .map_err(|violation| Refusal::PathUnsafe { s, violation })?;
+            joints = ik.joints;
+            theta[..joints.n].copy_from_slice(ik.solution.theta());
+        }
+        Ok(())
     }
 
     pub fn config(&self) -> &SafetyConfig {
@@ -264,7 +442,7 @@ impl Safety {
                 // are on), even where its end may be reachable.
                 return Err(Refusal::LeavesWorkspace { s, off_mm: off });
             }
-            self.check_configuration(model, &ik.joints, &ik.solution)
+            self.check_whole(model, &ik.joints, &ik.solution)
                 .map_err(|violation| {
                     if k == points {
                         Refusal::TargetUnsafe(violation)
@@ -464,7 +642,7 @@ mod tests {
         };
         assert_eq!(
             cfg.validate().unwrap_err(),
-            "safety.following_error_mm must be a positive number, got -1"
+            "safety.following_error_mm must lie in (0, 100] mm, got -1"
         );
     }
 }

@@ -34,7 +34,20 @@ pub enum TargetError {
     ZeroDirection,
     #[error("roll_rad needs a direction")]
     RollWithoutDirection,
+    #[error("{field} = {value:e} is outside [-{max}, {max}] {unit}")]
+    OutOfRange {
+        field: &'static str,
+        value: f64,
+        max: f64,
+        unit: &'static str,
+    },
 }
+
+/// Largest tip coordinate a target may have (mm): far beyond any cannula's reach, and small
+/// enough that distances and their squares stay finite.
+pub const MAX_TARGET_MM: f64 = 1e4;
+/// Largest roll a target may ask for (rad).
+pub const MAX_TARGET_ROLL_RAD: f64 = 1e3;
 
 impl IkTarget {
     /// A checked target; the direction is normalised.
@@ -48,23 +61,42 @@ impl IkTarget {
                 field: "position_mm",
             });
         }
+        if let Some(&value) = position_mm.iter().find(|v| v.abs() > MAX_TARGET_MM) {
+            return Err(TargetError::OutOfRange {
+                field: "position_mm",
+                value,
+                max: MAX_TARGET_MM,
+                unit: "mm",
+            });
+        }
         let direction = match direction {
             None => None,
             Some(d) => {
                 if d.iter().any(|v| !v.is_finite()) {
                     return Err(TargetError::NonFinite { field: "direction" });
                 }
+                // Scale by the largest component first: the norm of [1e308, 1e308, 0] would
+                // overflow to infinity and the "normalised" direction become zero.
                 let v = Vector3::from(d);
-                let norm = v.norm();
-                if norm < 1e-12 {
+                let scale = v.amax();
+                if scale <= 1e-12 {
                     return Err(TargetError::ZeroDirection);
                 }
-                Some(v / norm)
+                let v = v / scale;
+                Some(v / v.norm())
             }
         };
         if let Some(r) = roll_rad {
             if !r.is_finite() {
                 return Err(TargetError::NonFinite { field: "roll_rad" });
+            }
+            if r.abs() > MAX_TARGET_ROLL_RAD {
+                return Err(TargetError::OutOfRange {
+                    field: "roll_rad",
+                    value: r,
+                    max: MAX_TARGET_ROLL_RAD,
+                    unit: "rad",
+                });
             }
             if direction.is_none() {
                 return Err(TargetError::RollWithoutDirection);

@@ -7,6 +7,9 @@ use super::{KinError, Model, MAX_TUBES};
 /// (sums of lengths in floating point) are not rejected for a rounding error.
 pub const LIMIT_TOLERANCE_MM: f64 = 1e-9;
 
+/// Largest joint value [`Joints::new`] accepts (mm or rad).
+pub const MAX_JOINT_VALUE: f64 = 1e4;
+
 /// Joint values of up to [`MAX_TUBES`] tubes, innermost first. Entries past `n` are zero.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Joints {
@@ -16,7 +19,8 @@ pub struct Joints {
 }
 
 impl Joints {
-    /// Joints from slices of equal length (1..=MAX_TUBES); values are not range-checked here.
+    /// Joints from slices of equal length (1..=MAX_TUBES) of finite values within
+    /// [`MAX_JOINT_VALUE`] (travel limits are the model's to check).
     pub fn new(beta_mm: &[f64], alpha_rad: &[f64]) -> Result<Joints, KinError> {
         let n = beta_mm.len();
         if n == 0 || n > MAX_TUBES {
@@ -38,6 +42,28 @@ impl Joints {
             alpha_rad: [0.0; MAX_TUBES],
             n,
         };
+        for (field, values, rule) in [
+            (
+                "beta_mm",
+                beta_mm,
+                "an extension must lie within [-10000, 10000] mm",
+            ),
+            (
+                "alpha_rad",
+                alpha_rad,
+                "a rotation must lie within [-10000, 10000] rad",
+            ),
+        ] {
+            for (index, &value) in values.iter().enumerate() {
+                if !value.is_finite() {
+                    return Err(KinError::NonFinite { field, index });
+                }
+                // Far beyond any stage, and where sums and trigonometry lose their meaning.
+                if value.abs() > MAX_JOINT_VALUE {
+                    return Err(KinError::InvalidArgument { field, value, rule });
+                }
+            }
+        }
         j.beta_mm[..n].copy_from_slice(beta_mm);
         j.alpha_rad[..n].copy_from_slice(alpha_rad);
         Ok(j)

@@ -153,6 +153,8 @@ pub enum Request {
 
 /// `subscribe.rate_hz` when the field is absent.
 pub const DEFAULT_SUBSCRIBE_HZ: f64 = 10.0;
+/// Slowest `subscribe.rate_hz`: one event every 100 s (slower would not fit a timer period).
+pub const MIN_SUBSCRIBE_HZ: f64 = 0.01;
 
 /// Every command name the server accepts, for `unknown_command` messages.
 pub const COMMAND_NAMES: &[&str] = &[
@@ -300,10 +302,13 @@ fn parse_command(
             let rate_hz = f
                 .optional("rate_hz", Fields::number)?
                 .unwrap_or(DEFAULT_SUBSCRIBE_HZ);
-            if !(rate_hz > 0.0 && rate_hz <= limits.max_subscribe_hz) {
+            if !(MIN_SUBSCRIBE_HZ..=limits.max_subscribe_hz).contains(&rate_hz) {
                 return Err(f.bad(
                     "rate_hz",
-                    format!("{rate_hz} is outside (0, {}]", limits.max_subscribe_hz),
+                    format!(
+                        "{rate_hz:e} Hz is outside [{MIN_SUBSCRIBE_HZ}, {}] Hz",
+                        limits.max_subscribe_hz
+                    ),
                 ));
             }
             Ok(Request::Subscribe { rate_hz })
