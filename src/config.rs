@@ -351,6 +351,15 @@ fn unknown_key(path: String, key: &str, known: &[&str]) -> ConfigError {
     ConfigError::UnknownKey { key: path, hint }
 }
 
+/// A number for a message: plain when it reads well, else in exponent form (1e300).
+fn short(v: f64) -> String {
+    if v == 0.0 || (1e-4..1e9).contains(&v.abs()) {
+        v.to_string()
+    } else {
+        format!("{v:e}")
+    }
+}
+
 fn invalid(key: String, rule: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         key,
@@ -370,7 +379,9 @@ fn require(
     }
 }
 
-/// The rules of the `[[tubes]]` section: counts, positive sizes, nesting, a feasible travel set.
+/// The rules of the `[[tubes]]` section: counts, sizes within physical ranges (every tube
+/// first, so that a nesting message never quotes an absurd neighbour), nesting, a feasible
+/// travel set.
 pub fn validate_tubes(tubes: &[TubeConfig]) -> Result<Vec<Warning>, ConfigError> {
     let mut warnings = Vec::new();
     if tubes.is_empty() || tubes.len() > MAX_TUBES {
@@ -443,7 +454,7 @@ pub fn validate_tubes(tubes: &[TubeConfig]) -> Result<Vec<Warning>, ConfigError>
             require(
                 v <= max,
                 || key(k),
-                || format!("must be at most {max} {unit}, got {v}"),
+                || format!("must be at most {max} {unit}, got {}", short(v)),
             )?;
         }
         require(
@@ -456,6 +467,9 @@ pub fn validate_tubes(tubes: &[TubeConfig]) -> Result<Vec<Warning>, ConfigError>
                 )
             },
         )?;
+    }
+    for (i, t) in tubes.iter().enumerate() {
+        let key = |k: &str| format!("tubes[{i}].{k}");
         require(
             t.inner_diameter_mm < t.outer_diameter_mm,
             || key("inner_diameter_mm"),

@@ -681,6 +681,10 @@ mod tests {
             error_of(json!({"id": 1, "cmd": "mark"})).2,
             "mark.text: required field is missing"
         );
+        // 1e-20 Hz would be a 1e20 s timer period: a Duration overflow in the connection.
+        let (_, code, msg) = error_of(json!({"id": 1, "cmd": "subscribe", "rate_hz": 1e-20}));
+        assert_eq!(code, ErrorCode::BadField);
+        assert_eq!(msg, "subscribe.rate_hz: 1e-20 Hz is outside [0.01, 100] Hz");
         let (_, req) = parse(json!({"id": 1, "cmd": "subscribe"})).unwrap();
         assert_eq!(
             req,
@@ -722,6 +726,21 @@ mod prop {
             any::<f64>()
                 .prop_filter("finite", |x| x.is_finite())
                 .prop_map(|x| serde_json::json!(x)),
+            proptest::sample::select(vec![
+                0.0,
+                -0.0,
+                1e-300,
+                -1e-300,
+                1e-20,
+                1e300,
+                -1e300,
+                f64::MAX,
+                f64::MIN,
+                f64::MIN_POSITIVE
+            ])
+            .prop_map(|x| serde_json::json!(x)),
+            any::<i64>().prop_map(|x| serde_json::json!(x)),
+            any::<u64>().prop_map(|x| serde_json::json!(x)),
             "[a-z_]{0,12}".prop_map(Value::String),
         ]
     }
@@ -761,7 +780,14 @@ mod prop {
             }
             let line = Value::Object(obj).to_string();
             match parse_request(line.as_bytes(), LIMITS) {
-                Ok((id, _)) => prop_assert_eq!(id, serde_json::json!(1)),
+                Ok((id, request)) => {
+                    prop_assert_eq!(id, serde_json::json!(1));
+                    // Whatever parses is usable downstream without a panic.
+                    if let Request::Subscribe { rate_hz } = request {
+                        let period = std::time::Duration::try_from_secs_f64(1.0 / rate_hz);
+                        prop_assert!(period.is_ok(), "rate_hz {} has no timer period", rate_hz);
+                    }
+                }
                 Err(f) => {
                     prop_assert_eq!(f.id, serde_json::json!(1));
                     prop_assert!(f.error.message.starts_with(cmd), "{:?} does not name {}", f.error.message, cmd);
