@@ -457,6 +457,30 @@ pub fn validate_tubes(tubes: &[TubeConfig]) -> Result<Vec<Warning>, ConfigError>
                 || format!("must be at most {max} {unit}, got {}", short(v)),
             )?;
         }
+        // Lower bounds: a vanishing section or modulus makes the stiffness ratios NaN.
+        let floors = [
+            ("outer_diameter_mm", t.outer_diameter_mm, 0.05, "mm"),
+            ("youngs_modulus_gpa", t.youngs_modulus_gpa, 1.0, "GPa"),
+            ("strain_limit", t.strain_limit, 1e-4, ""),
+        ];
+        // A curvature of 1e-308 has a radius that overflows: straight (0) or at least 1e-6.
+        require(
+            t.precurvature_per_mm == 0.0 || t.precurvature_per_mm >= 1e-6,
+            || key("precurvature_per_mm"),
+            || {
+                format!(
+                    "must be 0 (straight) or at least 1e-6 /mm, got {}",
+                    short(t.precurvature_per_mm)
+                )
+            },
+        )?;
+        for (k, v, min, unit) in floors {
+            require(
+                v >= min,
+                || key(k),
+                || format!("must be at least {min} {unit}, got {}", short(v)),
+            )?;
+        }
         require(
             t.extension_min_mm >= -MAX_TUBE_LENGTH_MM,
             || key("extension_min_mm"),
