@@ -256,7 +256,9 @@ proptest! {
         )
     ) {
         let model = model();
-        let mut session = IkSession::new(&model);
+        let (config, _) = Config::from_toml_str(&std::fs::read_to_string(DEFAULT_CONFIG).unwrap()).unwrap();
+        let home = cannula::control::daemon::home_joints(&model, &config.control).unwrap();
+        let mut session = IkSession::new(&model, home);
         for (position, direction, roll) in lines {
             let mut request = serde_json::json!({"position_mm": position});
             if let Some(d) = direction {
