@@ -179,6 +179,16 @@ impl Config {
         };
         section(self.bus.validate())?;
         section(self.control.validate(self.tubes.len()))?;
+        if self.control.max_stall_ms >= self.bus.master_heartbeat_timeout_ms as f64 {
+            // The drives would have faulted on the missing master heartbeat first.
+            return Err(invalid(
+                "control.max_stall_ms".into(),
+                format!(
+                    "must be below bus.master_heartbeat_timeout_ms ({} ms), got {}",
+                    self.bus.master_heartbeat_timeout_ms, self.control.max_stall_ms
+                ),
+            ));
+        }
         if self.control.max_stall_ms >= self.bus.heartbeat_timeout_ms as f64 {
             // A longer stall is first seen as every drive's heartbeat lost.
             return Err(invalid(
@@ -729,6 +739,53 @@ extension_max_mm = 0.0
             .unwrap_err()
             .to_string();
         assert!(msg.contains("max_stall_ms"), "{msg}");
+    }
+
+    #[test]
+    fn sdo_and_master_heartbeat_timeouts_are_validated_with_key_and_range() {
+        let bus = |k: &str, v: &str| format!("{TWO}\n[bus]\n{k} = {v}\n");
+        let (c, _) = Config::from_toml_str(TWO).unwrap();
+        assert_eq!(
+            (c.bus.sdo_timeout_ms, c.bus.master_heartbeat_timeout_ms),
+            (100, 500)
+        );
+        let (c, _) = Config::from_toml_str(&bus("sdo_timeout_ms", "750")).unwrap();
+        assert_eq!(c.bus.sdo_timeout_ms, 750);
+        for (key, bad) in [
+            ("sdo_timeout_ms", "0"),
+            ("sdo_timeout_ms", "9"),
+            ("sdo_timeout_ms", "10001"),
+            ("master_heartbeat_timeout_ms", "200"),
+            ("master_heartbeat_timeout_ms", "65536"),
+        ] {
+            let msg = Config::from_toml_str(&bus(key, bad))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                msg.contains(&format!("bus.{key}")) && msg.contains("..="),
+                "{key} = {bad}: {msg}"
+            );
+        }
+        for (key, bad) in [
+            ("sdo_timeout_ms", "-1"),
+            ("sdo_timeout_ms", "1e308"),
+            ("master_heartbeat_timeout_ms", "\"long\""),
+        ] {
+            let msg = Config::from_toml_str(&bus(key, bad))
+                .unwrap_err()
+                .to_string();
+            assert!(msg.contains(key), "{key} = {bad}: {msg}");
+        }
+        // A stall limit the drives' watch of the master would beat.
+        let text = format!(
+            "{TWO}\n[bus]\nheartbeat_timeout_ms = 1000\nmaster_heartbeat_timeout_ms = 300\n\
+             [control]\nmax_stall_ms = 300.0\n"
+        );
+        let msg = Config::from_toml_str(&text).unwrap_err().to_string();
+        assert!(
+            msg.contains("control.max_stall_ms") && msg.contains("bus.master_heartbeat_timeout_ms"),
+            "{msg}"
+        );
     }
 
     #[test]

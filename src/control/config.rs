@@ -25,6 +25,12 @@ pub struct BusConfig {
     pub boot_timeout_ms: u64,
     /// How long enabling every drive may take (ms).
     pub enable_timeout_ms: u64,
+    /// How long each SDO answer may take during bring-up (ms); a slow drive (or an emulated
+    /// guest) needs more than the default.
+    pub sdo_timeout_ms: u64,
+    /// The drives' consumer time for the master's heartbeat (0x1016:1, ms): a drive that hears
+    /// no master heartbeat this long faults (EMCY 0x8130). The master sends it every 100 ms.
+    pub master_heartbeat_timeout_ms: u64,
 }
 
 impl Default for BusConfig {
@@ -39,6 +45,8 @@ impl Default for BusConfig {
             heartbeat_timeout_ms: 300,
             boot_timeout_ms: 3_000,
             enable_timeout_ms: 3_000,
+            sdo_timeout_ms: 100,
+            master_heartbeat_timeout_ms: 500,
         }
     }
 }
@@ -142,6 +150,9 @@ impl Default for RecordingConfig {
 /// (`NetworkConfig`'s master heartbeat consumer time): a stall limit must stay below it.
 const MAX_STALL_CEILING_MS: f64 = 500.0;
 
+/// How often the master sends its own heartbeat (ms), which the drives watch.
+pub const MASTER_HEARTBEAT_PERIOD_MS: u64 = 100;
+
 /// `v` in `(0, max]` (a physical range: beyond it the value is a typo, not a setting).
 fn positive_at_most(key: &str, v: f64, max: f64, unit: &str) -> Result<(), String> {
     if v.is_finite() && v > 0.0 && v <= max {
@@ -189,6 +200,15 @@ impl BusConfig {
         ] {
             within(key, v, 1, 600_000, "ms")?;
         }
+        within("bus.sdo_timeout_ms", self.sdo_timeout_ms, 10, 10_000, "ms")?;
+        // More than two of the master's 100 ms heartbeat periods, and a 16-bit object.
+        within(
+            "bus.master_heartbeat_timeout_ms",
+            self.master_heartbeat_timeout_ms,
+            MASTER_HEARTBEAT_PERIOD_MS * 2 + 1,
+            u64::from(u16::MAX),
+            "ms",
+        )?;
         if self.heartbeat_timeout_ms <= self.drive_heartbeat_ms {
             return Err(format!(
                 "bus.heartbeat_timeout_ms ({}) must be longer than bus.drive_heartbeat_ms ({})",

@@ -137,6 +137,11 @@ fn network_config(config: &Config, axes: &[AxisConfig]) -> anyhow::Result<Networ
     net.heartbeat_timeout = Duration::from_millis(bus.heartbeat_timeout_ms);
     net.boot_timeout = Duration::from_millis(bus.boot_timeout_ms);
     net.enable_timeout = Duration::from_millis(bus.enable_timeout_ms);
+    net.sdo_timeout = Duration::from_millis(bus.sdo_timeout_ms);
+    if let Some(master) = &mut net.master_heartbeat {
+        master.period = Duration::from_millis(super::config::MASTER_HEARTBEAT_PERIOD_MS);
+        master.drive_timeout = Duration::from_millis(bus.master_heartbeat_timeout_ms);
+    }
     Ok(net)
 }
 
