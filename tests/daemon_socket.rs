@@ -1,6 +1,7 @@
 //! The operator socket of a real `cannula run --sim` process: every kind of bad request gets an
 //! error naming the problem while the connection and the daemon keep serving, and a client that
-//! disconnects in the middle of a jog stops the jog (long before the deadman would).
+//! disconnects in the middle of a jog stops the jog (long before the deadman would), and a status
+//! asked right after a reply already shows what the reply said.
 
 mod daemon_support;
 
@@ -142,4 +143,42 @@ fn a_client_disconnecting_mid_jog_stops_the_jog() {
         later["joints"], settled["joints"],
         "stages still moving after the stop"
     );
+}
+
+#[test]
+fn a_status_asked_right_after_a_reply_shows_what_the_reply_said() {
+    let _one = exclusive();
+    let daemon = DaemonProcess::start("");
+    let mut c = daemon.client();
+    // Each reply is followed at once by a status on the same connection: it must already show
+    // the command's effect (the loop decided it in a cycle whose status is published first).
+    c.ok(json!({"id": "e", "cmd": "enable"}));
+    c.wait_status(Duration::from_secs(5), |s| s["mode"] == "hold");
+    let home = c.ok(json!({"id": "h", "cmd": "home"}));
+    let after_home = c.status();
+    assert!(
+        after_home["motion"]["id"] == home["motion_id"]
+            || after_home["last_motion"]["id"] == home["motion_id"],
+        "home #{} started, but the status knows nothing of it: {after_home}",
+        home["motion_id"]
+    );
+    c.wait_status(Duration::from_secs(60), |s| {
+        s["mode"] == "hold" && s["homed"] == true
+    });
+    for round in 0..5 {
+        let alpha = if round % 2 == 0 { 0.3 } else { 0.0 };
+        let started = c.ok(json!({"id": round, "cmd": "move_joints",
+            "beta_mm": [-205.0, -150.0, -125.0], "alpha_rad": [alpha, 0.6, -0.5],
+            "duration_s": 2.0}));
+        let status = c.status();
+        assert_eq!(status["mode"], "move_joints", "round {round}: {status}");
+        assert_eq!(
+            status["motion"]["id"], started["motion_id"],
+            "round {round}: {status}"
+        );
+        c.ok(json!({"id": "stop", "cmd": "stop"}));
+        let stopped = c.status();
+        assert_ne!(stopped["mode"], "move_joints", "round {round}: {stopped}");
+        c.wait_status(Duration::from_secs(5), |s| s["mode"] == "hold");
+    }
 }

@@ -85,6 +85,8 @@ pub enum LoopRefusal {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopAck {
     pub seq: u64,
+    /// The cycle that decided it: its status already shows the command's effect.
+    pub cycle: u64,
     pub result: Result<(), LoopRefusal>,
 }
 

@@ -567,7 +567,11 @@ impl ControlCycle {
     fn ack(&mut self, seq: u64, result: Result<(), LoopRefusal>) {
         // The async side drains acks continuously; a full ring only loses the reply (its
         // request times out with an error), never blocks the loop.
-        let _ = self.rings.acks.push(LoopAck { seq, result });
+        let _ = self.rings.acks.push(LoopAck {
+            seq,
+            cycle: self.cycle,
+            result,
+        });
     }
 
     fn retire(&mut self, plan: Box<JointTrajectory>) {

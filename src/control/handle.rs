@@ -636,21 +636,45 @@ async fn pump(
     let mut last_snapshot = tokio::time::Instant::now();
     let mut last_fault: Option<FaultCause> = None;
     let mut last_end: Option<u64> = None;
+    // Acks wait here until the status of their cycle is published, so that a `status` asked
+    // right after a reply already shows what the reply said (a started motion, a fault reset).
+    let mut early: Vec<LoopAck> = Vec::with_capacity(64);
     loop {
         ticker.tick().await;
         while let Ok(ack) = acks.pop() {
-            if let Some(tx) = shared.pending.lock().unwrap().remove(&ack.seq) {
-                let _ = tx.send(ack.result);
-            }
+            early.push(ack);
         }
         let mut newest = None;
         while let Ok(s) = status.pop() {
             newest = Some(s);
         }
+        if let Some(s) = newest {
+            *shared.latest.lock().unwrap() = Some(s);
+        }
+        let latest = *shared.latest.lock().unwrap();
+        let published = latest.map(|s| s.cycle);
+        // A loop that has ended publishes no more: answer what it decided.
+        let ended = acks.is_abandoned() && status.is_abandoned();
+        let answerable = |ack: &LoopAck| ended || published.is_some_and(|c| c >= ack.cycle);
+        if early.iter().any(answerable) {
+            // The status the operator reads next already holds what the reply says.
+            if let Some(s) = &latest {
+                shared.status_tx.send_replace(snapshot(s));
+                last_snapshot = tokio::time::Instant::now();
+            }
+            early.retain(|ack| {
+                if !answerable(ack) {
+                    return true;
+                }
+                if let Some(tx) = shared.pending.lock().unwrap().remove(&ack.seq) {
+                    let _ = tx.send(ack.result);
+                }
+                false
+            });
+        }
         // Freed here, off the loop.
         while retired.pop().is_ok() {}
         if let Some(s) = newest {
-            *shared.latest.lock().unwrap() = Some(s);
             if s.fault != last_fault {
                 if let (Some(cause), Some(rec)) = (s.fault, &shared.recorder) {
                     let _ = rec.event(LogLevel::Error, "fault", cause.to_string());
