@@ -346,7 +346,12 @@ fn limits_name_the_tube_and_bound() {
     let q = Joints::new(&[-230.0, -20.0, -10.0], &[0.0; 3]).unwrap();
     let e = m.check_joints(&q).unwrap_err().to_string();
     assert!(e.contains("tip") && e.contains("behind"), "{e}");
-    let mut q = Joints::new(&[5.0, -200.0, f64::NAN], &[0.0, f64::INFINITY, 1.0]).unwrap();
+    // Joints::new refuses non-finite values; joints set field by field (as a loop computes
+    // them) can still hold them, and the checks and the clamp must cope.
+    assert!(Joints::new(&[5.0, -200.0, f64::NAN], &[0.0, 0.0, 1.0]).is_err());
+    let mut q = Joints::new(&[5.0, -200.0, 0.0], &[0.0, 0.0, 1.0]).unwrap();
+    q.beta_mm[2] = f64::NAN;
+    q.alpha_rad[1] = f64::INFINITY;
     assert!(m.check_joints(&q).is_err());
     m.clamp_to_feasible(&mut q);
     m.check_joints(&q).unwrap();
