@@ -139,7 +139,10 @@ fn a_path_without_motion_holds_and_bad_inputs_are_errors() {
     assert!(m
         .follow_path(&h, &hs.theta()[..2], &h, &PathOptions::default(), false)
         .is_err());
-    let far = Joints::new(&[-205.0, -150.0, -125.0], &[1e308, 0.6, -0.5]).unwrap();
+    // Joints::new refuses it; a line computed field by field can still be that long.
+    assert!(Joints::new(&[-205.0, -150.0, -125.0], &[1e308, 0.6, -0.5]).is_err());
+    let mut far = Joints::new(&[-205.0, -150.0, -125.0], &[0.0, 0.6, -0.5]).unwrap();
+    far.alpha_rad[0] = 1e308;
     // A line 1e308 rad long cannot be walked in the step budget: a stop, named, not a hang.
     let out = m
         .follow_path(&h, hs.theta(), &far, &PathOptions::default(), false)
@@ -176,6 +179,10 @@ proptest! {
         prop_assert!((walked.position() - r.result.solution.position()).norm() < 1e-6);
         if r.result.reachable {
             prop_assert!(r.result.converged);
+            // Never through the edge of a fold (where the slow walk, a slightly different path
+            // or the real tubes may land on the other branch).
+            prop_assert!(r.min_stability_margin >= PathOptions::default().min_answer_margin,
+                "reachable through a margin of {}", r.min_stability_margin);
             prop_assert!((walked.position() - target.position_mm).norm() < 1e-6,
                 "reachable but the walk ends {} mm off",
                 (walked.position() - target.position_mm).norm());

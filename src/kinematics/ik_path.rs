@@ -174,6 +174,10 @@ impl Model {
                 v.snap = v.snap.or(out.snap);
                 break;
             }
+            if out.min_stability_margin < path.min_answer_margin {
+                // It gets there, but through the edge of a fold: not an answer to stand on.
+                break;
+            }
             let res = self.residual(target, &out.solution.tip, w);
             let ok = reached(&res, options);
             let r = IkResult {

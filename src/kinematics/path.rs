@@ -28,6 +28,11 @@ pub struct PathOptions {
     pub min_step_fraction: f64,
     /// Steps (accepted and refined) before the walk gives up, naming where it stopped.
     pub max_steps: u32,
+    /// An IK answer whose path comes closer to a snap than this stability margin (N mm/rad) is
+    /// not path-consistent: near a fold the branch is ill-defined (a slightly different path,
+    /// model or tube lands on the other one), and the daemon's safe set refuses it anyway
+    /// (`safety.min_stability_margin_nmm_per_rad`, 0.5 by default).
+    pub min_answer_margin: f64,
 }
 
 impl Default for PathOptions {
@@ -39,6 +44,7 @@ impl Default for PathOptions {
             max_newton_iterations: 8,
             min_step_fraction: 1e-7,
             max_steps: 20_000,
+            min_answer_margin: 0.5,
         }
     }
 }
