@@ -105,6 +105,10 @@ const TUBE_KEYS: &[&str] = &[
     "extension_max_mm",
 ];
 
+/// Shortest straight transmission the model accepts (mm): its torsional stiffness GJ / L
+/// stays finite, and a bench stage always sits some way behind the front plate.
+pub const MIN_STRAIGHT_LENGTH_MM: f64 = 1.0;
+
 /// Longest tube (straight or curved part) the model accepts (mm).
 pub const MAX_TUBE_LENGTH_MM: f64 = 2_000.0;
 
@@ -477,9 +481,16 @@ pub fn validate_tubes(tubes: &[TubeConfig]) -> Result<Vec<Warning>, ConfigError>
                 || format!("must be at most {max} {unit}, got {}", short(v)),
             )?;
         }
-        // Lower bounds: a vanishing section or modulus makes the stiffness ratios NaN.
+        // Lower bounds: a vanishing section or modulus makes the stiffness ratios NaN, and a
+        // vanishing transmission makes its torsional stiffness GJ / L overflow to infinity.
         let floors = [
             ("outer_diameter_mm", t.outer_diameter_mm, 0.05, "mm"),
+            (
+                "straight_length_mm",
+                t.straight_length_mm,
+                MIN_STRAIGHT_LENGTH_MM,
+                "mm",
+            ),
             ("youngs_modulus_gpa", t.youngs_modulus_gpa, 1.0, "GPa"),
             ("strain_limit", t.strain_limit, 1e-4, ""),
         ];

@@ -118,10 +118,91 @@ fn use_config(config: &Config) {
             let _ = axis.to_counts(axis.min);
         }
     }
-    // Solving must not panic. Not asserted yet: that the solved home tip is finite (one
-    // mutation to 2.2e-308 still loads and solves to NaN; see the branch's report).
+    // A configuration that loads must solve its home pose to a finite tip (or say why not):
+    // a NaN there would reach the loop, the operator and the recording.
     if let Ok(model) = Model::from_config(config) {
-        let _ = model.forward(&model.home(), None);
+        if let Ok(sol) = model.forward(&model.home(), None) {
+            assert_finite_solution(&sol, "the model's home");
+        }
+        if let Ok(home) = cannula::control::daemon::home_joints(&model, &config.control) {
+            if let Ok(sol) = model.forward(&home, None) {
+                assert_finite_solution(&sol, "control.home");
+            }
+        }
+    }
+}
+
+fn assert_finite_solution(sol: &cannula::kinematics::ForwardSolution, what: &str) {
+    let p = sol.position();
+    let d = sol.direction();
+    assert!(
+        p.iter().chain(d.iter()).all(|v| v.is_finite()),
+        "{what} solves to a non-finite tip {p:?} {d:?}"
+    );
+    assert!(
+        sol.stability_margin.is_finite() || sol.stability_margin == f64::INFINITY,
+        "{what}: stability margin {}",
+        sol.stability_margin
+    );
+}
+
+/// The value every extreme of [`extreme_value`] takes, one at a time, at every leaf: cheap and
+/// exhaustive where the random search only samples (it found a 2.2e-308 that solved to NaN).
+#[test]
+fn every_leaf_at_every_extreme_loads_or_names_a_key_and_solves_finite() {
+    let floats = [
+        0.0,
+        -0.0,
+        1e-300,
+        -1e-300,
+        1e300,
+        -1e300,
+        f64::MAX,
+        f64::MIN_POSITIVE,
+        -f64::MIN_POSITIVE,
+        f64::EPSILON,
+        f64::NAN,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        0.5,
+        -1.0,
+        2.0,
+        1e-9,
+    ];
+    let ints = [0i64, -1, 1, 255, 65_536, i64::MAX, i64::MIN];
+    let root = toml::Value::Table(full_default());
+    let mut paths = Vec::new();
+    leaves(&root, Vec::new(), &mut paths);
+    assert!(paths.len() > 100, "only {} leaves", paths.len());
+    let values = floats
+        .iter()
+        .map(|&f| toml::Value::Float(f))
+        .chain(ints.iter().map(|&i| toml::Value::Integer(i)))
+        .chain([
+            toml::Value::String(String::new()),
+            toml::Value::Boolean(true),
+        ]);
+    let values: Vec<toml::Value> = values.collect();
+    for path in &paths {
+        for v in &values {
+            let mut root = root.clone();
+            *get_mut(&mut root, path).unwrap() = v.clone();
+            let Ok(text) = toml::to_string(&root) else {
+                continue;
+            };
+            let loaded = std::panic::catch_unwind(|| Config::from_toml_str(&text));
+            let Ok(loaded) = loaded else {
+                panic!("{} = {v} panics the loader", path.join("."));
+            };
+            if let Ok((config, _)) = loaded {
+                let used = std::panic::catch_unwind(|| use_config(&config));
+                assert!(
+                    used.is_ok(),
+                    "{} = {v} loads and then fails",
+                    path.join(".")
+                );
+            }
+        }
     }
 }
 
