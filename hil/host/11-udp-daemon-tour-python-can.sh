@@ -28,9 +28,11 @@ TOLERANCE_MM=0.05
 export RUST_BACKTRACE=0 NO_COLOR=1
 
 # The HIL configuration on the UDP bus at the bench rate (500 Hz: this is the host, not the
-# emulated guest) and the bench's heartbeat timing (the guest's is relaxed for emulation).
+# emulated guest) and the bench's heartbeat and stall limits (the guest's are relaxed for
+# emulation; the guest's 400 ms stall limit is above the bench's 300 ms heartbeat timeout, which
+# the loader refuses).
 sed -e 's|^interface = "vcan0"|interface = "'"$bus"'"|' \
-    -e '/^drive_heartbeat_ms = /d' -e '/^heartbeat_timeout_ms = /d' \
+    -e '/^drive_heartbeat_ms = /d' -e '/^heartbeat_timeout_ms = /d' -e '/^max_stall_ms = /d' \
     -e "s|^rate_hz = .*|rate_hz = $(sed -n 's/^rate_hz = //p' "$hil/../config/default.toml")|" \
     "$hil/cannula-vcan.toml" >"$config"
 grep -q "^interface = \"$bus\"" "$config" || { echo "could not set the UDP bus in $config"; exit 1; }
