@@ -23,7 +23,7 @@ fn state(cycle: u64, t0: u64) -> StateRecord {
     s.cycle = cycle;
     s.time_ns = t0 + cycle * (1_000_000_000 / RATE_HZ);
     s.lateness_ns = (cycle % 97) as i64 * 311;
-    s.mode = "move_tip";
+    s.mode = cannula::control::vocabulary::Mode::MoveTip;
     s.tube_count = 3;
     let x = cycle as f64 * 1e-3;
     for i in 0..3 {

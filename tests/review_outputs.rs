@@ -175,7 +175,7 @@ fn csv_files_have_one_row_per_message_and_one_column_per_field() {
         row[col("log_time_ns")].parse::<u64>().unwrap(),
         expect.time_ns
     );
-    assert_eq!(row[col("mode")], expect.mode);
+    assert_eq!(row[col("mode")], expect.mode.as_str());
     assert_eq!(
         row[col("measured_translation_mm_middle")]
             .parse::<f64>()

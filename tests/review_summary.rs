@@ -154,7 +154,11 @@ fn tracking_per_mode() {
         ]
     );
     for m in &s.by_mode {
-        let in_mode: Vec<_> = truth.states.iter().filter(|st| st.mode == m.mode).collect();
+        let in_mode: Vec<_> = truth
+            .states
+            .iter()
+            .filter(|st| st.mode.as_str() == m.mode)
+            .collect();
         assert_eq!(m.cycles, in_mode.len() as u64, "{}", m.mode);
         assert!(close(m.seconds, in_mode.len() as f64 * 0.002, 1e-9));
         let (rms, max) = rms_max(in_mode.iter().map(|st| {

@@ -10,7 +10,8 @@ use anyhow::Context;
 
 use super::run::{load, motion, print_report, runtime, start, OPERATOR};
 use crate::control::daemon::{wait_until, DaemonOptions};
-use crate::server::{Command, Controller, Mode, MotionOutcome, MoveTip};
+use crate::control::vocabulary::{Command, Mode, MotionOutcome, MoveTip};
+use crate::server::Controller;
 
 /// `cannula bench ...`
 #[derive(Debug, clap::Args)]

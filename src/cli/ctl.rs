@@ -13,7 +13,8 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
-use crate::server::{MotionOutcome, Reply, StatusSnapshot, DEFAULT_SOCKET_PATH};
+use crate::control::vocabulary::MotionOutcome;
+use crate::server::{Reply, StatusSnapshot, DEFAULT_SOCKET_PATH};
 
 /// `println!` that reports a closed stdout (`cannula ctl watch | head -1`) as
 /// [`CtlError::StdoutClosed`] instead of panicking; the caller returns it with `?`.
@@ -765,7 +766,7 @@ pub fn format_status(s: &StatusSnapshot) -> String {
         None => "none".to_string(),
         Some(m) => format!(
             "{} #{}{}",
-            kind_name(m.kind),
+            m.kind.as_str(),
             m.id,
             m.progress
                 .map(|p| format!(" ({:.0}%)", p * 100.0))
@@ -776,9 +777,9 @@ pub fn format_status(s: &StatusSnapshot) -> String {
         None => "none".to_string(),
         Some(m) => format!(
             "{} #{} {}{}",
-            kind_name(m.kind),
+            m.kind.as_str(),
             m.id,
-            outcome_name(m.outcome),
+            m.outcome.as_str(),
             m.message
                 .as_deref()
                 .map(|t| format!(": {t}"))
@@ -808,7 +809,7 @@ pub fn format_state_line(s: &StatusSnapshot) -> String {
     let motion = s
         .motion
         .as_ref()
-        .map(|m| format!("{}#{}", kind_name(m.kind), m.id))
+        .map(|m| format!("{}#{}", m.kind.as_str(), m.id))
         .unwrap_or_else(|| "-".into());
     let fault = s
         .fault
@@ -823,23 +824,4 @@ pub fn format_state_line(s: &StatusSnapshot) -> String {
         fmt_vec(&s.joints.beta_mm, 2),
         fmt_vec(&s.joints.alpha_rad, 3),
     )
-}
-
-fn kind_name(k: crate::server::MotionKind) -> &'static str {
-    use crate::server::MotionKind::*;
-    match k {
-        Home => "home",
-        MoveTip => "move_tip",
-        MoveJoints => "move_joints",
-        Jog => "jog",
-    }
-}
-
-fn outcome_name(o: MotionOutcome) -> &'static str {
-    match o {
-        MotionOutcome::Completed => "completed",
-        MotionOutcome::Stopped => "stopped",
-        MotionOutcome::Faulted => "faulted",
-        MotionOutcome::Refused => "refused",
-    }
 }

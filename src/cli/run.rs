@@ -11,9 +11,8 @@ use crate::config::Config;
 use crate::control::daemon::{wait_until, Daemon, DaemonOptions, RunReport};
 use crate::control::handle::LoopHandle;
 use crate::control::rt::Percentiles;
-use crate::server::{
-    Command, Controller, Mode, MotionOutcome, MoveTip, Origin, Outcome, Server, Transport,
-};
+use crate::control::vocabulary::{Command, Mode, MotionOutcome, MoveTip, Outcome};
+use crate::server::{Controller, Origin, Server, Transport};
 
 /// `cannula run`: the daemon.
 #[derive(Debug, clap::Args)]

@@ -8,9 +8,9 @@ use nalgebra::{UnitQuaternion, Vector3};
 use super::joint_move::JointTrajectory;
 use super::safety::Violation;
 use super::tip_path::{TipPath, MAX_JOINTS};
+use super::vocabulary::{Mode, MotionKind, MotionOutcome};
 use crate::cia402::State;
 use crate::kinematics::{Joints, MAX_TUBES};
-use crate::server::{Mode, MotionKind, MotionOutcome};
 
 /// Most drives the loop addresses (two per tube).
 pub const MAX_DRIVES: usize = MAX_JOINTS;

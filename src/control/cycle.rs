@@ -24,13 +24,13 @@ use super::joint_move::JointTrajectory;
 use super::rt::{DurationHistogram, Tick};
 use super::safety::Safety;
 use super::tip_path::{JointRateLimits, TipMotion, TipMotionError, TipMotionLimits, MAX_JOINTS};
+use super::vocabulary::{Mode, MotionKind, MotionOutcome};
 use crate::cia402::{AxisConfig, State};
 use crate::drives::{DriveEvent, DriveNetwork, DrivesError};
 use crate::kinematics::{
     ForwardSolution, IkOptions, IkTarget, Joints, Model, PathOptions, MAX_TUBES,
 };
 use crate::record::{self, LogLevel, LoopEvent, LoopRecorder, StateRecord};
-use crate::server::{Mode, MotionKind, MotionOutcome};
 
 /// The loop's ends of the rings to the async side.
 pub struct LoopRings {
@@ -1260,7 +1260,7 @@ impl ControlCycle {
         record.missed_cycles = tick.missed;
         record.time_ns = now_ns + self.wall_offset_ns;
         record.lateness_ns = tick.lateness_ns as i64;
-        record.mode = status.mode.as_str();
+        record.mode = status.mode;
         record.tube_count = self.n as u8;
         for i in 0..self.n {
             record.measured.translation_mm[i] = self.measured.beta_mm[i];

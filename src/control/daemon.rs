@@ -331,7 +331,8 @@ impl Daemon {
 
     /// Stops motion, disables the drives, stops the loop and finishes the recording.
     pub async fn shutdown(mut self) -> anyhow::Result<RunReport> {
-        use crate::server::{Command, Controller, Mode, Origin, Transport};
+        use super::vocabulary::{Command, Mode};
+        use crate::server::{Controller, Origin, Transport};
         let origin = Origin {
             connection: 0,
             transport: Transport::Unix,

@@ -21,12 +21,12 @@ use super::config::ControlConfig;
 use super::joint_move::JointTrajectory;
 use super::safety::{Refusal, Safety};
 use super::tip_path::{JointRateLimits, TipPath, MAX_JOINTS};
+use super::vocabulary::{Command, Jog, Mode, MotionKind, MoveTip, Outcome};
 use crate::kinematics::forward::roll_of;
 use crate::kinematics::{IkOptions, IkTarget, Joints, Model};
 use crate::record::{LogLevel, RecorderHandle};
 use crate::server::{
-    ActiveMotion, Command, Controller, Exchange, FinishedMotion, Jog, Mode, MotionKind, Origin,
-    Outcome, ReplyError, StatusSnapshot, TipPose,
+    ActiveMotion, Controller, Exchange, FinishedMotion, Origin, ReplyError, StatusSnapshot, TipPose,
 };
 
 /// The async side's ends of the rings.
@@ -170,7 +170,7 @@ impl LoopHandle {
         let status = self.status_now()?;
         ready_for_motion(&status, kind != MotionKind::Home)?;
         let start = status.commanded;
-        let name = kind_name(kind);
+        let name = kind.as_str();
         p.safety
             .check_joint_target(&p.model, &target)
             .map_err(|v| ReplyError::refused(format!("{name}: the target: {v}; nothing moved")))?;
@@ -220,7 +220,7 @@ impl LoopHandle {
         Ok(Outcome::MotionStarted { motion_id })
     }
 
-    async fn move_tip(&self, m: &crate::server::MoveTip) -> Result<Outcome, ReplyError> {
+    async fn move_tip(&self, m: &MoveTip) -> Result<Outcome, ReplyError> {
         let p = &self.shared.planning;
         let speed = m.speed_mm_s.unwrap_or(p.control.tip_speed_mm_s);
         if speed > p.control.max_tip_speed_mm_s {
@@ -445,17 +445,8 @@ fn precheck_jog(p: &Planning, status: &LoopStatus, velocity: &JogVelocity) -> Re
     }
 }
 
-fn kind_name(kind: MotionKind) -> &'static str {
-    match kind {
-        MotionKind::Home => "home",
-        MotionKind::MoveTip => "move_tip",
-        MotionKind::MoveJoints => "move_joints",
-        MotionKind::Jog => "jog",
-    }
-}
-
 fn refused_motion(kind: MotionKind, refusal: &Refusal) -> ReplyError {
-    ReplyError::refused(format!("{}: {refusal}; nothing moved", kind_name(kind)))
+    ReplyError::refused(format!("{}: {refusal}; nothing moved", kind.as_str()))
 }
 
 /// Motions need enabled drives, no motion in progress and (except homing) a homed robot.
@@ -480,7 +471,7 @@ fn ready_for_motion(status: &LoopStatus, needs_home: bool) -> Result<(), ReplyEr
     if let Some((_, kind, _)) = status.motion {
         return Err(ReplyError::invalid_state(format!(
             "a {} motion is in progress: stop it first",
-            kind_name(kind)
+            kind.as_str()
         )));
     }
     if needs_home && !status.homed {
@@ -691,13 +682,13 @@ async fn pump(
                         Some(EndReason::Fault(_)) | None => format!(
                             "motion {} ({}) ended: {:?}",
                             end.id,
-                            kind_name(end.kind),
+                            end.kind.as_str(),
                             end.outcome
                         ),
                         Some(reason) => format!(
                             "motion {} ({}) ended: {:?}: {reason}",
                             end.id,
-                            kind_name(end.kind),
+                            end.kind.as_str(),
                             end.outcome
                         ),
                     };

@@ -1,4 +1,8 @@
 //! The control loop: the fixed-rate thread and its timing ([`rt`]).
+//!
+//! [`vocabulary`] holds the loop's API types (operator commands, modes, motion kinds and
+//! outcomes); the operator interface ([`crate::server`]) and the recording ([`crate::record`])
+//! import them from here.
 
 pub mod branch_check;
 pub mod bus_tap;
@@ -12,3 +16,4 @@ pub mod master_lock;
 pub mod rt;
 pub mod safety;
 pub mod tip_path;
+pub mod vocabulary;

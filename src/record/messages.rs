@@ -7,6 +7,7 @@
 use serde::Serialize;
 
 use super::types::{CanRecord, StateRecord, TipPose, TubeJoints};
+use crate::control::vocabulary::Mode;
 
 /// `{sec, nsec}` as Foxglove's `time` type.
 #[derive(Debug, Clone, Copy, Serialize, PartialEq, Eq)]
@@ -121,7 +122,7 @@ struct StateView<'a> {
     missed_cycles: u64,
     timestamp: Time,
     lateness_ns: i64,
-    mode: &'static str,
+    mode: Mode,
     measured: JointsView<'a>,
     commanded: JointsView<'a>,
     tip_measured: PoseView,
@@ -476,6 +477,30 @@ mod tests {
         assert_eq!(v["drives"][1]["node"], 2);
         assert_eq!(v["drives"][0]["statusword"], 0x0237);
         assert!(v["ik"]["residual"].is_null());
+    }
+
+    /// The typed mode is recorded as the same strings `cannula review` and the schema's readers
+    /// have always read (and that the review's mode colours key on).
+    #[test]
+    fn state_json_records_each_mode_by_its_old_name() {
+        let expected = [
+            (Mode::Disabled, "disabled"),
+            (Mode::Hold, "hold"),
+            (Mode::Homing, "homing"),
+            (Mode::MoveTip, "move_tip"),
+            (Mode::MoveJoints, "move_joints"),
+            (Mode::Jog, "jog"),
+            (Mode::Fault, "fault"),
+        ];
+        assert_eq!(expected.len(), Mode::ALL.len());
+        for (mode, name) in expected {
+            let mut s = StateRecord::EMPTY;
+            s.mode = mode;
+            let mut out = Vec::new();
+            write_state(&mut out, &s).unwrap();
+            let text = std::str::from_utf8(&out).unwrap();
+            assert!(text.contains(&format!(r#""mode":"{name}""#)), "{text}");
+        }
     }
 
     #[test]

@@ -19,6 +19,7 @@
 //! [`recover`] turns a partial file left by a crash into a valid indexed one.
 //!
 //! ```
+//! use cannula::control::vocabulary::Mode;
 //! use cannula::record::{LogLevel, LoopEvent, Recorder, RecorderConfig, StateRecord};
 //!
 //! let dir = tempfile::tempdir().unwrap();
@@ -30,7 +31,7 @@
 //! // Loop thread, every cycle: fill a record in place and push it (never blocks).
 //! let mut state = StateRecord::EMPTY;
 //! state.cycle = 1;
-//! state.mode = "hold";
+//! state.mode = Mode::Hold;
 //! assert!(rings.push_state(&state));
 //! rings.push_event(&LoopEvent::new(state.time_ns, LogLevel::Error, "EMCY").node(3).code(0x8611));
 //!

@@ -3,6 +3,8 @@
 //! They hold no heap data (names are `&'static str`, arrays are fixed with a count) so a push
 //! into the ring is a plain memory copy: no allocation on the real-time path.
 
+use crate::control::vocabulary::Mode;
+
 /// Most tubes a record can describe (the robot has three; the model supports more).
 pub const MAX_TUBES: usize = 6;
 /// Most drives a record can describe (two per tube).
@@ -103,8 +105,8 @@ pub struct StateRecord {
     /// How late the loop woke up against the absolute deadline it was due at (the first one
     /// missed after a stall), ns (negative: early).
     pub lateness_ns: i64,
-    /// The active mode's name, e.g. `"move_tip"`, `"hold"`, `"fault"`.
-    pub mode: &'static str,
+    /// The active mode, recorded by its wire name (`"move_tip"`, `"hold"`, `"fault"`).
+    pub mode: Mode,
     /// Number of tubes described in the joint arrays.
     pub tube_count: u8,
     /// Joints measured by the drives this cycle.
@@ -136,7 +138,7 @@ impl StateRecord {
         missed_cycles: 0,
         time_ns: 0,
         lateness_ns: 0,
-        mode: "idle",
+        mode: Mode::Disabled,
         tube_count: 0,
         measured: TubeJoints::ZERO,
         commanded: TubeJoints::ZERO,

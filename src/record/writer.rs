@@ -19,6 +19,7 @@ use super::{
     Health, LoopEvent, RecordError, RecorderConfig, RecordingSummary, StateRecord,
     MAX_COMPRESSION_THREADS, PARTIAL_SUFFIX, POLL_INTERVAL,
 };
+use crate::control::vocabulary::Mode;
 
 /// How often the recorder's own counters are written.
 const STATS_INTERVAL: Duration = Duration::from_secs(1);
@@ -408,7 +409,7 @@ pub(super) struct WriterThread {
     flush_interval: Duration,
     tf: Decimator,
     scene: Decimator,
-    last_mode: Option<&'static str>,
+    last_mode: Option<Mode>,
     reported: RecorderStats,
     stats: RecorderStats,
 }
@@ -598,7 +599,7 @@ impl WriterThread {
                     format!("mode {} at cycle {}", s.mode, s.cycle),
                 ),
                 Some(old) => (
-                    if s.mode == "fault" {
+                    if s.mode == Mode::Fault {
                         LogLevel::Error
                     } else {
                         LogLevel::Info

@@ -422,7 +422,7 @@ mod tests {
         s.cycle = 42;
         s.time_ns = 1_797_238_800_123_456_789;
         s.lateness_ns = -1500;
-        s.mode = "move_tip";
+        s.mode = crate::control::vocabulary::Mode::MoveTip;
         s.tube_count = 3;
         s.measured.translation_mm[..3].copy_from_slice(&[-10.0, -20.0, -30.5]);
         s.commanded.rotation_rad[..3].copy_from_slice(&[0.1, 0.2, 0.3]);

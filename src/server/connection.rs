@@ -19,11 +19,10 @@ use tokio::sync::watch;
 use tokio::time::{Instant, Interval, MissedTickBehavior};
 
 use super::auth::{AuthGate, AuthLimiter, AuthPeer, Token};
-use super::controller::{
-    Command, Controller, Exchange, JogStopReason, Origin, StatusSnapshot, Transport,
-};
+use super::controller::{Controller, Exchange, Origin, StatusSnapshot, Transport};
 use super::line::{LineEvent, LineReader};
 use super::protocol::{parse_request, ErrorCode, ParseLimits, Reply, ReplyError, Request};
+use crate::control::vocabulary::{Command, JogStopReason};
 
 /// A write that makes no progress for this long (client not reading) ends the connection.
 const WRITE_TIMEOUT: Duration = Duration::from_secs(5);

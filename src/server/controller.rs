@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 
 use super::protocol::ReplyError;
+use crate::control::vocabulary::{Command, Mode, MotionKind, MotionOutcome, Outcome};
 
 /// What the control loop must offer the operator interface.
 pub trait Controller: Send + Sync + 'static {
@@ -91,181 +92,6 @@ pub struct Exchange<'a> {
     pub reply: &'a str,
 }
 
-/// A validated operator command (units in the field names), as handed to the controller.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "cmd", rename_all = "snake_case")]
-pub enum Command {
-    /// Enable all drives (CiA 402 operation enabled), holding position.
-    Enable,
-    /// Disable all drives after stopping motion.
-    Disable,
-    /// Run the homing procedure.
-    Home,
-    /// Move the tip along a straight line to a pose.
-    MoveTip(MoveTip),
-    /// Time-synchronised joint move.
-    MoveJoints(MoveJoints),
-    /// Start or renew a velocity jog (renewed within the deadman period or it stops).
-    Jog(Jog),
-    /// Stop any motion with a controlled ramp and hold.
-    Stop,
-    /// Quick stop on every drive (operator emergency stop).
-    Estop,
-    /// Clear a fault once its cause is gone.
-    ResetFault,
-    /// A note for the recording.
-    Mark {
-        /// The note.
-        text: String,
-    },
-    /// Sent by the server itself, never by a client: a jog of this connection must stop.
-    StopJog {
-        /// Why the server stops it.
-        reason: JogStopReason,
-    },
-}
-
-impl Command {
-    /// The wire name of the command (`"move_tip"`, ...).
-    pub fn name(&self) -> &'static str {
-        match self {
-            Command::Enable => "enable",
-            Command::Disable => "disable",
-            Command::Home => "home",
-            Command::MoveTip(_) => "move_tip",
-            Command::MoveJoints(_) => "move_joints",
-            Command::Jog(_) => "jog",
-            Command::Stop => "stop",
-            Command::Estop => "estop",
-            Command::ResetFault => "reset_fault",
-            Command::Mark { .. } => "mark",
-            Command::StopJog { .. } => "stop_jog",
-        }
-    }
-}
-
-/// `move_tip` target.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct MoveTip {
-    /// Tip position in the base frame, millimetres.
-    pub position_mm: [f64; 3],
-    /// Tip direction (unit vector, normalised by the parser); `None` keeps the current one.
-    pub direction: Option<[f64; 3]>,
-    /// Roll about the tip direction, radians; `None` leaves it free.
-    pub roll_rad: Option<f64>,
-    /// Tip speed along the line, mm/s (> 0); `None` uses the configured default.
-    pub speed_mm_s: Option<f64>,
-}
-
-/// `move_joints` target: one value per tube, innermost first.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct MoveJoints {
-    /// Translation of each tube, millimetres.
-    pub beta_mm: Vec<f64>,
-    /// Rotation of each tube, radians.
-    pub alpha_rad: Vec<f64>,
-    /// Duration (> 0 s); `None` lets the trajectory generator pick the fastest one.
-    pub duration_s: Option<f64>,
-}
-
-/// `jog` velocities.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "space", rename_all = "snake_case")]
-pub enum Jog {
-    /// Cartesian tip velocity, mm/s.
-    Tip {
-        /// Velocity of the tip in the base frame.
-        velocity_mm_s: [f64; 3],
-    },
-    /// Joint velocities, one per tube.
-    Joints {
-        /// Translation speeds, mm/s.
-        beta_mm_s: Vec<f64>,
-        /// Rotation speeds, rad/s.
-        alpha_rad_s: Vec<f64>,
-    },
-}
-
-/// Why the server stopped a jog on its own.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum JogStopReason {
-    /// Not renewed within the deadman period.
-    DeadmanTimeout,
-    /// The client disconnected (or its connection failed) mid-jog.
-    Disconnected,
-    /// The server is shutting down.
-    Shutdown,
-}
-
-/// What a successful command returns (the reply's `result`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(untagged)]
-pub enum Outcome {
-    /// A motion was accepted and has started; `status.motion.id` and later
-    /// `status.last_motion.id` carry this number.
-    MotionStarted {
-        /// Identifier of the motion.
-        motion_id: u64,
-    },
-    /// The command took effect; nothing more to say (`{}` on the wire).
-    Done {},
-}
-
-impl Outcome {
-    /// `Done` without the braces.
-    pub const DONE: Outcome = Outcome::Done {};
-}
-
-/// Operating mode of the controller.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Mode {
-    /// Drives disabled.
-    Disabled,
-    /// Enabled, holding position.
-    Hold,
-    /// Homing.
-    Homing,
-    /// Tip-space straight-line move.
-    MoveTip,
-    /// Joint-space trajectory.
-    MoveJoints,
-    /// Velocity jog.
-    Jog,
-    /// Faulted: drives quick-stopped; needs `reset_fault`.
-    Fault,
-}
-
-impl Mode {
-    /// The wire name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Mode::Disabled => "disabled",
-            Mode::Hold => "hold",
-            Mode::Homing => "homing",
-            Mode::MoveTip => "move_tip",
-            Mode::MoveJoints => "move_joints",
-            Mode::Jog => "jog",
-            Mode::Fault => "fault",
-        }
-    }
-}
-
-/// Kind of a motion (for `motion` and `last_motion`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum MotionKind {
-    /// `home`.
-    Home,
-    /// `move_tip`.
-    MoveTip,
-    /// `move_joints`.
-    MoveJoints,
-    /// `jog`.
-    Jog,
-}
-
 /// The motion in progress.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActiveMotion {
@@ -275,20 +101,6 @@ pub struct ActiveMotion {
     pub kind: MotionKind,
     /// Fraction done, 0..=1, when the controller knows it.
     pub progress: Option<f64>,
-}
-
-/// How a motion ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum MotionOutcome {
-    /// Reached its target within tolerance.
-    Completed,
-    /// Stopped early by `stop`, `disable`, the jog deadman or a disconnect.
-    Stopped,
-    /// Ended by a fault or `estop`.
-    Faulted,
-    /// Refused during execution (e.g. the path would leave the safe set).
-    Refused,
 }
 
 /// The last motion that ended.

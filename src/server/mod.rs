@@ -106,9 +106,12 @@ pub use auth::{Token, AUTH_BACKOFF_MAX, AUTH_BACKOFF_START, MIN_TOKEN_BYTES};
 pub use config::{ServerConfig, DEFAULT_SOCKET_PATH, RESERVED_IDLE_TIMEOUT_MS};
 pub use connection::{BAD_LINES_PER_S, BAD_LINE_BURST, RECORDED_LINE_BYTES};
 pub use controller::{
-    ActiveMotion, Command, Controller, Exchange, FinishedMotion, Jog, JogStopReason, Joints, Mode,
-    MotionKind, MotionOutcome, MoveJoints, MoveTip, Origin, Outcome, StatusSnapshot, TipPose,
+    ActiveMotion, Controller, Exchange, FinishedMotion, Joints, Origin, StatusSnapshot, TipPose,
     Transport,
+};
+// The loop's vocabulary, defined in `control`: re-exported because it is this interface's too.
+pub use crate::control::vocabulary::{
+    Command, Jog, JogStopReason, Mode, MotionKind, MotionOutcome, MoveJoints, MoveTip, Outcome,
 };
 pub use line::{LineEvent, LineReader};
 pub use listener::{serve_stream, Server};

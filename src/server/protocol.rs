@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
-use super::controller::{Command, Jog, MoveJoints, MoveTip};
+use crate::control::vocabulary::{Command, Jog, MoveJoints, MoveTip};
 
 /// Machine-readable error class of an error reply (`error.code`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -8,10 +8,10 @@ use std::time::Duration;
 use tokio::sync::{watch, Notify};
 
 use super::controller::{
-    ActiveMotion, Command, Controller, Exchange, FinishedMotion, Mode, MotionKind, MotionOutcome,
-    Origin, Outcome, StatusSnapshot, TipPose,
+    ActiveMotion, Controller, Exchange, FinishedMotion, Origin, StatusSnapshot, TipPose,
 };
 use super::protocol::ReplyError;
+use crate::control::vocabulary::{Command, Mode, MotionKind, MotionOutcome, Outcome};
 
 /// Records commands and simulates their effect on a [`StatusSnapshot`].
 pub struct RecordingController {

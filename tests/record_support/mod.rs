@@ -4,6 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use cannula::control::vocabulary::Mode;
 use cannula::record::{
     CanDirection, CanRecord, DriveSample, RecorderConfig, StateRecord, TipPose, MAX_DRIVES,
 };
@@ -24,7 +25,11 @@ pub fn state(cycle: u64) -> StateRecord {
     s.cycle = cycle;
     s.time_ns = T0_NS + cycle * PERIOD_NS;
     s.lateness_ns = (cycle % 17) as i64 * 1000 - 3000;
-    s.mode = if cycle < 100 { "hold" } else { "move_tip" };
+    s.mode = if cycle < 100 {
+        Mode::Hold
+    } else {
+        Mode::MoveTip
+    };
     s.tube_count = 3;
     for i in 0..3 {
         s.measured.translation_mm[i] = 10.0 * i as f64 + cycle as f64 * 1e-3;

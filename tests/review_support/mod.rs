@@ -13,6 +13,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
+use cannula::control::vocabulary::Mode;
 use cannula::record::{
     CanDirection, CanRecord, DriveSample, LogLevel, LoopEvent, Recorder, RecorderConfig,
     StateRecord, TipPose,
@@ -313,7 +314,7 @@ pub fn record_run(dir: &Path, spec: &Spec) -> Truth {
             s.missed_cycles = OVERRUN_SKIP.end - OVERRUN_SKIP.start;
             s.lateness_ns = (s.missed_cycles * PERIOD_NS) as i64 + 300_000;
         }
-        s.mode = mode;
+        s.mode = Mode::from_name(mode).expect("a mode of the schedule");
         s.tube_count = TUBES as u8;
         s.measured.translation_mm[..TUBES].copy_from_slice(&measured_tr);
         s.measured.rotation_rad[..TUBES].copy_from_slice(&measured_rot);
