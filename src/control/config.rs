@@ -1,55 +1,8 @@
-//! The controller's own configuration sections: `[bus]`, `[control]` and `[recording]`
-//! (`[safety]` is in [`super::safety`], `[server]` in [`crate::server`]). Every key has a
-//! default; validation names the key and the rule.
+//! The controller's own configuration sections: `[control]` and `[recording]` (`[safety]` is in
+//! [`super::safety`], `[bus]` in [`crate::drives`], `[server]` in [`crate::server`]). Every key
+//! has a default; validation names the key and the rule.
 
 use serde::{Deserialize, Serialize};
-
-use crate::can::BusSpec;
-
-/// `[bus]`: where the drives are and the bus budget.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct BusConfig {
-    /// `can0` on the bench, `vcan0` in HIL tests, `inproc` for the built-in simulator,
-    /// `udp://239.74.163.2:43113` between processes without kernel CAN.
-    pub interface: BusSpec,
-    /// Bit rate of the physical bus, for the load check (bit/s).
-    pub bitrate: u32,
-    /// Largest worst-case bus load accepted (fraction of the bit rate).
-    pub load_ceiling: f64,
-    /// Heartbeat producer time written to every drive (ms).
-    pub drive_heartbeat_ms: u64,
-    /// How long a drive's heartbeat may be missing before it is lost (ms).
-    pub heartbeat_timeout_ms: u64,
-    /// How long to wait for every drive's boot-up after the NMT reset (ms).
-    pub boot_timeout_ms: u64,
-    /// How long enabling every drive may take (ms).
-    pub enable_timeout_ms: u64,
-    /// How long each SDO answer may take during bring-up (ms); a slow drive (or an emulated
-    /// guest) needs more than the default.
-    pub sdo_timeout_ms: u64,
-    /// The drives' consumer time for the master's heartbeat (0x1016:1, ms): a drive that hears
-    /// no master heartbeat this long faults (EMCY 0x8130). The master sends it every 100 ms.
-    pub master_heartbeat_timeout_ms: u64,
-}
-
-impl Default for BusConfig {
-    fn default() -> Self {
-        BusConfig {
-            interface: BusSpec::Inproc {
-                name: "default".to_owned(),
-            },
-            bitrate: 1_000_000,
-            load_ceiling: 0.8,
-            drive_heartbeat_ms: 100,
-            heartbeat_timeout_ms: 300,
-            boot_timeout_ms: 3_000,
-            enable_timeout_ms: 3_000,
-            sdo_timeout_ms: 100,
-            master_heartbeat_timeout_ms: 500,
-        }
-    }
-}
 
 /// `[control]`: the loop and the motion it makes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -150,9 +103,6 @@ impl Default for RecordingConfig {
 /// (`NetworkConfig`'s master heartbeat consumer time): a stall limit must stay below it.
 const MAX_STALL_CEILING_MS: f64 = 500.0;
 
-/// How often the master sends its own heartbeat (ms), which the drives watch.
-pub const MASTER_HEARTBEAT_PERIOD_MS: u64 = 100;
-
 /// `v` in `(0, max]` (a physical range: beyond it the value is a typo, not a setting).
 fn positive_at_most(key: &str, v: f64, max: f64, unit: &str) -> Result<(), String> {
     if v.is_finite() && v > 0.0 && v <= max {
@@ -168,54 +118,6 @@ fn within(key: &str, v: u64, min: u64, max: u64, unit: &str) -> Result<(), Strin
         Ok(())
     } else {
         Err(format!("{key} must lie in {min}..={max} {unit}, got {v}"))
-    }
-}
-
-impl BusConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        // Classical CAN runs at most 1 Mbit/s; CAN FD data phases reach 8 Mbit/s.
-        within(
-            "bus.bitrate",
-            u64::from(self.bitrate),
-            10_000,
-            8_000_000,
-            "bit/s",
-        )?;
-        if !(self.load_ceiling > 0.0 && self.load_ceiling <= 1.0) {
-            return Err(format!(
-                "bus.load_ceiling must be in (0, 1], got {}",
-                self.load_ceiling
-            ));
-        }
-        // Heartbeat times go to 16-bit objects (0x1017, 0x1016) in ms.
-        for (key, v) in [
-            ("bus.drive_heartbeat_ms", self.drive_heartbeat_ms),
-            ("bus.heartbeat_timeout_ms", self.heartbeat_timeout_ms),
-        ] {
-            within(key, v, 1, u64::from(u16::MAX), "ms")?;
-        }
-        for (key, v) in [
-            ("bus.boot_timeout_ms", self.boot_timeout_ms),
-            ("bus.enable_timeout_ms", self.enable_timeout_ms),
-        ] {
-            within(key, v, 1, 600_000, "ms")?;
-        }
-        within("bus.sdo_timeout_ms", self.sdo_timeout_ms, 10, 10_000, "ms")?;
-        // More than two of the master's 100 ms heartbeat periods, and a 16-bit object.
-        within(
-            "bus.master_heartbeat_timeout_ms",
-            self.master_heartbeat_timeout_ms,
-            MASTER_HEARTBEAT_PERIOD_MS * 2 + 1,
-            u64::from(u16::MAX),
-            "ms",
-        )?;
-        if self.heartbeat_timeout_ms <= self.drive_heartbeat_ms {
-            return Err(format!(
-                "bus.heartbeat_timeout_ms ({}) must be longer than bus.drive_heartbeat_ms ({})",
-                self.heartbeat_timeout_ms, self.drive_heartbeat_ms
-            ));
-        }
-        Ok(())
     }
 }
 

@@ -130,18 +130,7 @@ fn network_config(config: &Config, axes: &[AxisConfig]) -> anyhow::Result<Networ
     let period = config.control.period();
     let mut net = NetworkConfig::from_axes(axes, period)
         .map_err(|e| anyhow::anyhow!("[[axes]] node ids: {e}"))?;
-    let bus = &config.bus;
-    net.bitrate = bus.bitrate;
-    net.load_ceiling = bus.load_ceiling;
-    net.drive_heartbeat = Duration::from_millis(bus.drive_heartbeat_ms);
-    net.heartbeat_timeout = Duration::from_millis(bus.heartbeat_timeout_ms);
-    net.boot_timeout = Duration::from_millis(bus.boot_timeout_ms);
-    net.enable_timeout = Duration::from_millis(bus.enable_timeout_ms);
-    net.sdo_timeout = Duration::from_millis(bus.sdo_timeout_ms);
-    if let Some(master) = &mut net.master_heartbeat {
-        master.period = Duration::from_millis(super::config::MASTER_HEARTBEAT_PERIOD_MS);
-        master.drive_timeout = Duration::from_millis(bus.master_heartbeat_timeout_ms);
-    }
+    config.bus.apply_to(&mut net);
     Ok(net)
 }
 

@@ -3,7 +3,8 @@
 //! the control loop calls every cycle (allocation-free), with faults reported as
 //! [`DriveEvent`]s.
 //!
-//! - [`config`]: [`NetworkConfig`], the timings and limits of one network.
+//! - [`config`]: [`NetworkConfig`], the timings and limits of one network, and [`BusConfig`],
+//!   the `[bus]` section that sets them.
 //! - [`network`]: [`DriveNetwork`], owning the bus and every node's protocol state.
 //! - [`event`]: [`DriveEvent`], what the exchange noticed (EMCY, fault, heartbeat loss, ...).
 //!
@@ -13,7 +14,7 @@ pub mod config;
 pub mod event;
 pub mod network;
 
-pub use config::{MasterHeartbeat, NetworkConfig};
+pub use config::{BusConfig, MasterHeartbeat, NetworkConfig};
 pub use event::DriveEvent;
 pub use network::{DriveNetwork, DriveStatus, Phase};
 

@@ -7,7 +7,8 @@
 //! `jacobian` and `inverse` never allocate, lock or do I/O, so the control loop can call them
 //! every cycle. Units: mm, rad, N (energies in N mm, stiffnesses `EI` in N mm^2).
 //!
-//! Layout: [`tubes`] (the model and its precomputed stiffnesses), [`joints`] (joint values and
+//! Layout: [`config`] (the `[[tubes]]` and `[model]` sections and their rules), [`tubes`] (the
+//! model and its precomputed stiffnesses), [`joints`] (joint values and
 //! the feasible set), [`regions`], [`energy`] (energy, gradient, Hessian, equilibrium),
 //! [`forward`], [`jacobian`], [`ik`], [`safety`], [`path`] (the equilibrium followed along a
 //! joint-space line: continuation and snaps), [`branches`] (other stable equilibria at the same
@@ -17,6 +18,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod branches;
+pub mod config;
 pub mod energy;
 pub mod forward;
 pub mod ik;
@@ -30,6 +32,7 @@ pub mod safety;
 pub mod tubes;
 
 pub use branches::{BranchSearch, BranchSurvey};
+pub use config::{ModelConfig, TubeConfig};
 pub use energy::Equilibrium;
 pub use forward::{BackbonePoint, ForwardSolution};
 pub use ik::{IkOptions, IkResult, IkTarget, SeedTable, TargetError};

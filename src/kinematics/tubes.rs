@@ -2,7 +2,9 @@
 
 use std::f64::consts::PI;
 
-use crate::config::{feasible_extension_intervals, validate_tubes, ModelConfig, TubeConfig};
+use super::config::{
+    feasible_extension_intervals, validate_model, validate_tubes, ModelConfig, TubeConfig,
+};
 
 use super::{KinError, MAX_TUBES};
 
@@ -70,7 +72,7 @@ impl Model {
     /// Builds the model from tube descriptions (validated again here, so any caller is safe).
     pub fn new(tubes: &[TubeConfig], settings: ModelConfig) -> Result<Model, KinError> {
         validate_tubes(tubes).map_err(|e| KinError::Config(e.to_string()))?;
-        crate::config::validate_model(&settings).map_err(|e| KinError::Config(e.to_string()))?;
+        validate_model(&settings).map_err(|e| KinError::Config(e.to_string()))?;
         let feasible = feasible_extension_intervals(tubes)
             .ok_or_else(|| KinError::Config("no feasible configuration".into()))?;
         let mut out = [Tube::default(); MAX_TUBES];
@@ -84,11 +86,6 @@ impl Model {
             settings,
             names: tubes.iter().enumerate().map(|(i, t)| t.label(i)).collect(),
         })
-    }
-
-    /// The model of a loaded configuration.
-    pub fn from_config(config: &crate::config::Config) -> Result<Model, KinError> {
-        Model::new(&config.tubes, config.model)
     }
 
     /// Number of tubes.
