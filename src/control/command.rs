@@ -108,14 +108,20 @@ pub enum FaultCause {
     HeartbeatLost { node: u8 },
     #[error("node {node}: the drive reports a following error")]
     DriveFollowingError { node: u8 },
-    #[error("node {node}: could not reach {target} (stuck in {stuck_in})")]
+    #[error(
+        "node {node}: could not reach {target} (stuck in {})",
+        .stuck_in.map_or("no statusword", State::name)
+    )]
     TransitionFailed {
         node: u8,
-        stuck_in: &'static str,
-        target: &'static str,
+        /// `None`: the drive sent no statusword.
+        stuck_in: Option<State>,
+        target: State,
     },
     #[error("node {node}: drive left operation enabled (now {state})")]
-    DriveDisabled { node: u8, state: &'static str },
+    DriveDisabled { node: u8, state: State },
+    #[error("node {node}: drive left operation enabled (now rebooted)")]
+    DriveRebooted { node: u8 },
     #[error("CAN bus error: {0}")]
     Bus(&'static str),
     #[error("the safe set was left: {0}")]

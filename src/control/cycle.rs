@@ -20,6 +20,7 @@ use super::command::{
     LoopStatus, MotionEnd, MAX_DRIVES,
 };
 use super::config::ControlConfig;
+use super::fault_rules::{self, DriveCondition, Observation, PowerState};
 use super::joint_move::JointTrajectory;
 use super::rt::{DurationHistogram, Tick};
 use super::safety::Safety;
@@ -321,14 +322,11 @@ impl ControlCycle {
         if tick.stalled() {
             self.on_stall(tick, now_ns);
             self.consecutive_overruns += 1;
-            if self.consecutive_overruns >= self.control.max_consecutive_overruns {
-                self.enter_fault(
-                    FaultCause::Overruns {
-                        count: self.consecutive_overruns,
-                    },
-                    now_ns,
-                );
-            }
+            let overruns = Observation::Overruns {
+                count: self.consecutive_overruns,
+                limit: self.control.max_consecutive_overruns,
+            };
+            self.observe(overruns, now_ns);
         } else {
             self.consecutive_overruns = 0;
         }
@@ -375,17 +373,12 @@ impl ControlCycle {
         if let Some(rec) = self.recorder.as_mut() {
             rec.push_event(&ev);
         }
-        let limit_ms = self.control.max_stall_ms;
-        if tick.lateness_ns as f64 > limit_ms * 1e6 {
-            self.enter_fault(
-                FaultCause::Stall {
-                    lateness_ns: tick.lateness_ns,
-                    periods: tick.missed,
-                    limit_ms,
-                },
-                now_ns,
-            );
-        }
+        let stall = Observation::Stall {
+            lateness_ns: tick.lateness_ns,
+            periods: tick.missed,
+            limit_ms: self.control.max_stall_ms,
+        };
+        self.observe(stall, now_ns);
     }
 
     fn on_network_error(&mut self, e: &DrivesError, now_ns: u64) {
@@ -393,7 +386,7 @@ impl ControlCycle {
             DrivesError::Bus { action, .. } => *action,
             _ => "the cyclic exchange failed",
         };
-        self.enter_fault(FaultCause::Bus(what), now_ns);
+        self.observe(Observation::BusFailure { action: what }, now_ns);
     }
 
     /// Measured joints from the drives' actual positions, and their shape.
@@ -441,126 +434,57 @@ impl ControlCycle {
                 self.measured_theta[..n].copy_from_slice(solution.theta());
                 self.measured_walked_from = self.measured;
                 self.measured_solution = Some(solution);
-                if snaps > 0 && self.power == Power::Enabled {
-                    self.enter_fault(FaultCause::BranchJump { jump_mm }, now_ns);
+                if snaps > 0 {
+                    self.observe(Observation::BranchJump { jump_mm }, now_ns);
                 }
             }
             Err(_) => {
                 self.measured_solution = None;
-                if self.power == Power::Enabled && self.feedback_complete {
-                    self.enter_fault(FaultCause::MeasuredShape, now_ns);
+                self.observe(Observation::MeasuredShapeFailed, now_ns);
+            }
+        }
+    }
+
+    /// Drive events from this cycle's frames, and the drives' states: records and faults.
+    fn take_events(&mut self, now_ns: u64) {
+        let count = self.network.events().len();
+        for k in 0..count {
+            let event = self.network.events()[k];
+            let record = event_record(&event, self.wall_ns(now_ns));
+            if let (Some(rec), Some(ev)) = (self.recorder.as_mut(), record) {
+                rec.push_event(&ev);
+            }
+            self.observe(Observation::Drive(event), now_ns);
+        }
+        // A drive that leaves operation enabled by itself while we run is a fault too.
+        for j in 0..self.network.len() {
+            if let Some(status) = self.network.status(j) {
+                if let Some(state) = status.state {
+                    let node = status.node;
+                    self.observe(Observation::DriveState { node, state }, now_ns);
                 }
             }
         }
     }
 
-    /// Drive events from this cycle's frames: faults and their records.
-    fn take_events(&mut self, now_ns: u64) {
-        let count = self.network.events().len();
-        for k in 0..count {
-            let event = self.network.events()[k];
-            let time_ns = self.wall_ns(now_ns);
-            let (cause, record) = match event {
-                DriveEvent::Emcy { node, emcy } => {
-                    let ev = LoopEvent::new(time_ns, LogLevel::Error, "EMCY")
-                        .node(node)
-                        .code(u32::from(emcy.code));
-                    // 0x0000 is "error reset / no error": not a fault.
-                    let cause = (emcy.code != 0).then_some(FaultCause::Emcy {
-                        node,
-                        code: emcy.code,
-                        register: emcy.register,
-                        name: crate::canopen::emcy::error_code_name(emcy.code),
-                    });
-                    (cause, Some(ev))
-                }
-                DriveEvent::Fault {
-                    node, statusword, ..
-                } => (
-                    Some(FaultCause::DriveFault { node, statusword }),
-                    Some(
-                        LoopEvent::new(time_ns, LogLevel::Error, "drive fault")
-                            .node(node)
-                            .code(u32::from(statusword)),
-                    ),
-                ),
-                DriveEvent::HeartbeatLost { node, .. } => (
-                    Some(FaultCause::HeartbeatLost { node }),
-                    Some(LoopEvent::new(time_ns, LogLevel::Error, "heartbeat lost").node(node)),
-                ),
-                DriveEvent::FollowingError { node, .. } => (
-                    Some(FaultCause::DriveFollowingError { node }),
-                    Some(
-                        LoopEvent::new(time_ns, LogLevel::Error, "drive following error")
-                            .node(node),
-                    ),
-                ),
-                DriveEvent::TransitionFailed {
-                    node,
-                    stuck_in,
-                    target,
-                } => (
-                    Some(FaultCause::TransitionFailed {
-                        node,
-                        stuck_in: stuck_in.map(State::name).unwrap_or("no statusword"),
-                        target: target.name(),
-                    }),
-                    Some(
-                        LoopEvent::new(time_ns, LogLevel::Error, "drive transition failed")
-                            .node(node),
-                    ),
-                ),
-                DriveEvent::Bus { kind } => {
-                    let bad = matches!(kind, crate::can::ErrorKind::BusFault);
-                    (
-                        bad.then_some(FaultCause::Bus("controller error report (error frame)")),
-                        Some(LoopEvent::new(time_ns, LogLevel::Warning, "CAN bus error")),
-                    )
-                }
-                DriveEvent::HeartbeatResumed { node, .. } => (
-                    None,
-                    Some(LoopEvent::new(time_ns, LogLevel::Info, "heartbeat resumed").node(node)),
-                ),
-                DriveEvent::FaultCleared { node, .. } => (
-                    None,
-                    Some(LoopEvent::new(time_ns, LogLevel::Info, "drive fault cleared").node(node)),
-                ),
-                DriveEvent::UnexpectedBootUp { node } => (
-                    Some(FaultCause::DriveDisabled {
-                        node,
-                        state: "rebooted",
-                    }),
-                    Some(LoopEvent::new(time_ns, LogLevel::Error, "unexpected boot-up").node(node)),
-                ),
-                _ => (None, None),
-            };
-            if let (Some(rec), Some(ev)) = (self.recorder.as_mut(), record) {
-                rec.push_event(&ev);
+    /// Applies the fault rules to one observation; a fault quick-stops every drive in this
+    /// cycle. Returns whether it did.
+    fn observe(&mut self, observation: Observation, now_ns: u64) -> bool {
+        match fault_rules::fault(observation, self.power_state()) {
+            Some(cause) => {
+                self.enter_fault(cause, now_ns);
+                true
             }
-            if let Some(cause) = cause {
-                if matches!(self.power, Power::Enabled | Power::Enabling { .. }) {
-                    self.enter_fault(cause, now_ns);
-                }
-            }
+            None => false,
         }
-        // A drive that leaves operation enabled by itself while we run is a fault too.
-        if self.power == Power::Enabled {
-            for j in 0..self.network.len() {
-                if let Some(status) = self.network.status(j) {
-                    if let Some(state) = status.state {
-                        if state != State::OperationEnabled {
-                            self.enter_fault(
-                                FaultCause::DriveDisabled {
-                                    node: status.node,
-                                    state: state.name(),
-                                },
-                                now_ns,
-                            );
-                            break;
-                        }
-                    }
-                }
-            }
+    }
+
+    fn power_state(&self) -> PowerState {
+        match self.power {
+            Power::Disabled => PowerState::Disabled,
+            Power::Enabling { .. } => PowerState::Enabling,
+            Power::Enabled => PowerState::Enabled,
+            Power::Fault => PowerState::Fault,
         }
     }
 
@@ -760,20 +684,15 @@ impl ControlCycle {
     fn fault_still_present(&self) -> Option<FaultCause> {
         for j in 0..self.network.len() {
             let status = self.network.status(j)?;
-            if status.heartbeat_lost {
-                return Some(FaultCause::HeartbeatLost { node: status.node });
-            }
-            if let (Some(sw), Some(State::Fault | State::FaultReactionActive)) =
-                (status.statusword, status.state)
-            {
-                // A drive fault clears with the reset edge the network sends; it is "present"
-                // only when the drive also stopped talking (no recent feedback).
-                if status.last_feedback.is_none() {
-                    return Some(FaultCause::DriveFault {
-                        node: status.node,
-                        statusword: sw,
-                    });
-                }
+            let cause = fault_rules::still_present(DriveCondition {
+                node: status.node,
+                heartbeat_lost: status.heartbeat_lost,
+                statusword: status.statusword,
+                state: status.state,
+                has_feedback: status.last_feedback.is_some(),
+            });
+            if cause.is_some() {
+                return cause;
             }
         }
         None
@@ -901,7 +820,7 @@ impl ControlCycle {
                 self.commanded_velocity = [0.0; MAX_JOINTS];
                 self.refresh_commanded_shape();
             } else if now_ns > deadline_ns {
-                self.enter_fault(FaultCause::EnableTimeout, now_ns);
+                self.observe(Observation::EnableDeadlinePassed, now_ns);
             }
         }
         if matches!(
@@ -1169,17 +1088,17 @@ impl ControlCycle {
     /// Commanded joints to drive counts. Outside a stage's travel is a fault (nothing is sent
     /// beyond the stage's software limits).
     fn send_targets(&mut self, now_ns: u64) {
-        let driving = matches!(self.power, Power::Enabled);
         for j in 0..2 * self.n {
             let value = self.commanded.joint(j);
             match self.axes[j].to_counts(value) {
                 Ok(counts) => self.network.set_target(j, counts),
-                Err(_) if driving => {
-                    self.enter_fault(FaultCause::StageTravel { joint: j, value }, now_ns);
-                    return;
+                // Not driving, it is no fault: the network holds the drives where they are.
+                Err(_) => {
+                    let outside = Observation::OutsideStageTravel { joint: j, value };
+                    if self.observe(outside, now_ns) {
+                        return;
+                    }
                 }
-                // Not driving: the network holds the drives at their actual positions anyway.
-                Err(_) => {}
             }
         }
     }
@@ -1296,6 +1215,39 @@ impl ControlCycle {
         }
         rec.push_state(&record);
     }
+}
+
+/// The `/cannula/events` record of a drive event (faults are decided by [`fault_rules`]).
+fn event_record(event: &DriveEvent, time_ns: u64) -> Option<LoopEvent> {
+    let ev = |level, text| LoopEvent::new(time_ns, level, text);
+    Some(match *event {
+        DriveEvent::Emcy { node, emcy } => ev(LogLevel::Error, "EMCY")
+            .node(node)
+            .code(u32::from(emcy.code)),
+        DriveEvent::Fault {
+            node, statusword, ..
+        } => ev(LogLevel::Error, "drive fault")
+            .node(node)
+            .code(u32::from(statusword)),
+        DriveEvent::HeartbeatLost { node, .. } => ev(LogLevel::Error, "heartbeat lost").node(node),
+        DriveEvent::FollowingError { node, .. } => {
+            ev(LogLevel::Error, "drive following error").node(node)
+        }
+        DriveEvent::TransitionFailed { node, .. } => {
+            ev(LogLevel::Error, "drive transition failed").node(node)
+        }
+        DriveEvent::Bus { .. } => ev(LogLevel::Warning, "CAN bus error"),
+        DriveEvent::HeartbeatResumed { node, .. } => {
+            ev(LogLevel::Info, "heartbeat resumed").node(node)
+        }
+        DriveEvent::FaultCleared { node, .. } => {
+            ev(LogLevel::Info, "drive fault cleared").node(node)
+        }
+        DriveEvent::UnexpectedBootUp { node } => {
+            ev(LogLevel::Error, "unexpected boot-up").node(node)
+        }
+        DriveEvent::NmtStateChanged { .. } | DriveEvent::Malformed { .. } => return None,
+    })
 }
 
 fn pose(p: &Vector3<f64>, r: &UnitQuaternion<f64>) -> record::TipPose {

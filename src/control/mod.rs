@@ -10,6 +10,7 @@ pub mod command;
 pub mod config;
 pub mod cycle;
 pub mod daemon;
+pub mod fault_rules;
 pub mod handle;
 pub mod joint_move;
 pub mod master_lock;
