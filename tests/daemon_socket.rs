@@ -177,8 +177,12 @@ fn a_status_asked_right_after_a_reply_shows_what_the_reply_said() {
             "round {round}: {status}"
         );
         c.ok(json!({"id": "stop", "cmd": "stop"}));
+        // The stop is in the status at once: the motion is gone, or it is decelerating.
         let stopped = c.status();
-        assert_ne!(stopped["mode"], "move_joints", "round {round}: {stopped}");
+        assert!(
+            stopped["mode"] != "move_joints" || stopped["motion"]["stopping"] == true,
+            "round {round}: {stopped}"
+        );
         c.wait_status(Duration::from_secs(5), |s| s["mode"] == "hold");
     }
 }

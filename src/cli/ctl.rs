@@ -768,9 +768,13 @@ pub fn format_status(s: &StatusSnapshot) -> String {
             "{} #{}{}",
             m.kind.as_str(),
             m.id,
-            m.progress
-                .map(|p| format!(" ({:.0}%)", p * 100.0))
-                .unwrap_or_default()
+            if m.stopping {
+                " (stopping)".to_string()
+            } else {
+                m.progress
+                    .map(|p| format!(" ({:.0}%)", p * 100.0))
+                    .unwrap_or_default()
+            }
         ),
     };
     let last = match &s.last_motion {

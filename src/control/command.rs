@@ -209,8 +209,8 @@ pub struct LoopStatus {
     pub mode: Mode,
     pub enabled: bool,
     pub homed: bool,
-    /// The motion in progress: id, kind, progress 0..1.
-    pub motion: Option<(u64, MotionKind, f64)>,
+    /// The motion in progress: id, kind, progress 0..1 (`None` while it is being stopped).
+    pub motion: Option<(u64, MotionKind, Option<f64>)>,
     pub last_motion: Option<MotionEnd>,
     pub fault: Option<FaultCause>,
     pub measured: Joints,

@@ -1131,7 +1131,9 @@ impl ControlCycle {
         };
         let motion = match &self.motion {
             Motion::None => None,
-            Motion::Tip { id, motion, .. } => Some((*id, MotionKind::MoveTip, motion.progress())),
+            Motion::Tip { id, motion, .. } => {
+                Some((*id, MotionKind::MoveTip, Some(motion.progress())))
+            }
             Motion::Joints {
                 id,
                 kind,
@@ -1141,10 +1143,11 @@ impl ControlCycle {
             } => {
                 let d = plan.duration_s().max(1e-9);
                 let p = ((now_ns - start_ns) as f64 * 1e-9 / d).min(1.0);
-                Some((*id, *kind, p))
+                Some((*id, *kind, Some(p)))
             }
-            Motion::Jog { id, .. } => Some((*id, MotionKind::Jog, 0.0)),
-            Motion::Brake { id, kind, .. } => Some((*id, *kind, 1.0)),
+            Motion::Jog { id, .. } => Some((*id, MotionKind::Jog, Some(0.0))),
+            // Braking to a stop: no progress to report, and the status says it is stopping.
+            Motion::Brake { id, kind, .. } => Some((*id, *kind, None)),
         };
         let status = LoopStatus {
             cycle: tick.cycle,

@@ -598,7 +598,8 @@ pub fn snapshot(s: &LoopStatus) -> StatusSnapshot {
         motion: s.motion.map(|(id, kind, progress)| ActiveMotion {
             id,
             kind,
-            progress: Some(progress),
+            progress,
+            stopping: progress.is_none(),
         }),
         last_motion: s.last_motion.map(|m| FinishedMotion {
             id: m.id,

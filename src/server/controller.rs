@@ -101,6 +101,10 @@ pub struct ActiveMotion {
     pub kind: MotionKind,
     /// Fraction done, 0..=1, when the controller knows it.
     pub progress: Option<f64>,
+    /// Being brought to a stop (by `stop`, `disable` or the end of a jog): the stages are
+    /// decelerating; `last_motion` tells the outcome once they have.
+    #[serde(default)]
+    pub stopping: bool,
 }
 
 /// The last motion that ended.

@@ -76,7 +76,7 @@
 //!
 //! **Status** (`status` result and `state` events): `cycle`, `time_s`, `mode` (`disabled`,
 //! `hold`, `homing`, `move_tip`, `move_joints`, `jog`, `fault`), `enabled`, `homed`, `motion`
-//! (`{id, kind, progress}` or null), `last_motion` (`{id, kind, outcome: completed | stopped |
+//! (`{id, kind, progress, stopping}` or null; `stopping` while a stopped motion decelerates), `last_motion` (`{id, kind, outcome: completed | stopped |
 //! faulted | refused, message}` or null), `fault` (cause or null), `tip` and `target_tip`
 //! (`{position_mm, direction, roll_rad}` or null), `joints` (`{beta_mm, alpha_rad}`). A client
 //! waits for motion `k` by watching for `last_motion.id == k`.

@@ -129,6 +129,7 @@ impl RecordingController {
                 id,
                 kind,
                 progress: Some(0.0),
+                stopping: false,
             });
             s.target_tip = target;
         });
