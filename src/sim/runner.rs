@@ -15,9 +15,27 @@ use super::config::NodeConfig;
 use super::node::SimNode;
 use super::SimError;
 use crate::can::inproc::InprocBus;
-use crate::can::{Bus, CanError};
+use crate::can::{Bus, CanError, Timestamp};
 use crate::canopen::nmt::NmtState;
 use crate::cia402::State;
+
+/// When a frame arrived, on the nodes' clock: its receive timestamp (the kernel's on SocketCAN)
+/// moved back from now by its age. A timestamp from the future or older than a few seconds is
+/// another clock (a test's, a sender's on another machine): then the frame counts as arriving now.
+fn arrival(stamp: Timestamp, now: Instant, wall_now: Timestamp) -> Instant {
+    const MAX_AGE: Duration = Duration::from_secs(5);
+    let Some(age) = wall_now.as_nanos().checked_sub(stamp.as_nanos()) else {
+        return now;
+    };
+    let age = Duration::from_nanos(age);
+    if age > MAX_AGE {
+        return now;
+    }
+    now.checked_sub(age).unwrap_or(now)
+}
+
+/// Most frames read before the nodes' time advances (a backlog is read first, see `run`).
+const MAX_FRAMES_PER_TICK: usize = 4096;
 
 /// How often the nodes' time advances when the bus is quiet.
 const TICK: Duration = Duration::from_millis(1);
@@ -123,18 +141,29 @@ impl SimRunner {
                 self.inject(inj);
             }
             let wait = TICK.saturating_sub(last_tick.elapsed());
-            match self.bus.recv_timeout(wait) {
-                Ok(Some(rx)) => {
-                    let now = Instant::now();
-                    for node in &mut self.nodes {
-                        node.handle(&rx.frame, now, &mut out);
+            // Everything that has already arrived is read, each frame at the time it arrived,
+            // before time advances: a simulator starved for a while (a loaded host, an emulated
+            // guest) would otherwise judge the heartbeat consumer's timeout with the master's
+            // heartbeats still in its socket queue, and fault on a master that never went
+            // silent (seen in the HIL guest: EMCY 0x8130 with no gap over 170 ms on the bus).
+            // Bounded, so a flood cannot hold time still.
+            let mut next = self.bus.recv_timeout(wait);
+            for _ in 0..MAX_FRAMES_PER_TICK {
+                match next {
+                    Ok(Some(rx)) => {
+                        let at = arrival(rx.timestamp, Instant::now(), Timestamp::now());
+                        for node in &mut self.nodes {
+                            node.handle(&rx.frame, at, &mut out);
+                        }
                     }
+                    Ok(None) => break,
+                    Err(e) if e.is_recoverable() => {
+                        tracing::warn!(error = %e, "simulator bus reported an error");
+                        break;
+                    }
+                    Err(e) => return Err(bus_err(e)),
                 }
-                Ok(None) => {}
-                Err(e) if e.is_recoverable() => {
-                    tracing::warn!(error = %e, "simulator bus reported an error");
-                }
-                Err(e) => return Err(bus_err(e)),
+                next = self.bus.try_recv();
             }
             let now = Instant::now();
             if now.duration_since(last_tick) >= TICK {
@@ -240,5 +269,34 @@ impl SimHandle {
 impl Drop for SimHandle {
     fn drop(&mut self) {
         let _ = self.shutdown();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_frame_counts_at_the_time_it_arrived_when_its_stamp_is_on_this_clock() {
+        let now = Instant::now();
+        let wall = Timestamp::from_nanos(1_800_000_000_000_000_000);
+        let stamp = Timestamp::from_nanos(wall.as_nanos() - 2_000_000_000);
+        assert_eq!(arrival(stamp, now, wall), now - Duration::from_secs(2));
+        assert_eq!(arrival(wall, now, wall), now);
+    }
+
+    #[test]
+    fn a_stamp_from_another_clock_counts_as_now() {
+        let now = Instant::now();
+        let wall = Timestamp::from_nanos(1_800_000_000_000_000_000);
+        // From the future, far in the past (a test's counter clock), or zero.
+        for stamp in [
+            wall.as_nanos() + 1,
+            wall.as_nanos() - 6_000_000_000,
+            1_000,
+            0,
+        ] {
+            assert_eq!(arrival(Timestamp::from_nanos(stamp), now, wall), now);
+        }
     }
 }
