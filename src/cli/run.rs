@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 
 use crate::config::Config;
+use crate::control::command::LoopStatus;
 use crate::control::daemon::{wait_until, Daemon, DaemonOptions, RunReport};
 use crate::control::handle::LoopHandle;
 use crate::control::rt::Percentiles;
@@ -255,6 +256,16 @@ pub(crate) async fn motion(
     command: Command,
     timeout: Duration,
 ) -> anyhow::Result<(MotionOutcome, Option<String>, Duration)> {
+    motion_watched(handle, command, timeout, |_| {}).await
+}
+
+/// [`motion`], showing every status seen on the way (polled every 2 ms) to `watch`.
+pub(crate) async fn motion_watched(
+    handle: &LoopHandle,
+    command: Command,
+    timeout: Duration,
+    mut watch: impl FnMut(&LoopStatus),
+) -> anyhow::Result<(MotionOutcome, Option<String>, Duration)> {
     let name = command.name();
     let started = Instant::now();
     let outcome = handle
@@ -264,10 +275,19 @@ pub(crate) async fn motion(
     let Outcome::MotionStarted { motion_id } = outcome else {
         anyhow::bail!("{name} started no motion");
     };
-    let ended = wait_until(handle, timeout, |s| {
-        s.last_motion.is_some_and(|m| m.id == motion_id)
-    })
-    .await;
+    let deadline = tokio::time::Instant::now() + timeout;
+    let ended = loop {
+        if let Some(s) = handle.latest() {
+            watch(&s);
+            if s.last_motion.is_some_and(|m| m.id == motion_id) {
+                break true;
+            }
+        }
+        if tokio::time::Instant::now() >= deadline {
+            break false;
+        }
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    };
     let status = handle.latest().context("no status from the loop")?;
     if !ended {
         anyhow::bail!(
@@ -283,8 +303,102 @@ pub(crate) async fn motion(
     ))
 }
 
+/// What the tour's `move_tip` motions did with the joints: the commanded joints' path against
+/// the commanded tip's path, and the smallest stability margin of the commanded shape.
+#[derive(Debug, Clone)]
+struct TourStats {
+    model: crate::kinematics::Model,
+    last: Option<(crate::kinematics::Joints, nalgebra::Vector3<f64>, u64)>,
+    tip_mm: f64,
+    extension_mm: f64,
+    rotation_rad: f64,
+    min_margin: f64,
+    /// Range of each tube's rotation (rad).
+    rotation_range: [(f64, f64); crate::kinematics::MAX_TUBES],
+}
+
+impl TourStats {
+    fn new(model: crate::kinematics::Model) -> TourStats {
+        TourStats {
+            model,
+            last: None,
+            tip_mm: 0.0,
+            extension_mm: 0.0,
+            rotation_rad: 0.0,
+            min_margin: f64::INFINITY,
+            rotation_range: [(f64::INFINITY, f64::NEG_INFINITY); crate::kinematics::MAX_TUBES],
+        }
+    }
+
+    /// One status; `None` ends a stretch (the next sample starts a new one).
+    fn sample(&mut self, s: Option<&LoopStatus>) {
+        let Some(s) = s else {
+            self.last = None;
+            return;
+        };
+        let q = s.commanded;
+        let tip = s.commanded_tip_position_mm;
+        if let Some((lq, ltip, cycle)) = self.last {
+            if cycle == s.cycle {
+                return;
+            }
+            self.tip_mm += (tip - ltip).norm();
+            for i in 0..q.n {
+                self.extension_mm += (q.beta_mm[i] - lq.beta_mm[i]).abs();
+                self.rotation_rad += (q.alpha_rad[i] - lq.alpha_rad[i]).abs();
+            }
+        }
+        for i in 0..q.n {
+            let (lo, hi) = &mut self.rotation_range[i];
+            *lo = lo.min(q.alpha_rad[i]);
+            *hi = hi.max(q.alpha_rad[i]);
+        }
+        if let Ok(sol) = self
+            .model
+            .forward_unchecked(&q, Some(&s.commanded_theta[..q.n]))
+        {
+            self.min_margin = self.min_margin.min(sol.stability_margin);
+        }
+        self.last = Some((q, tip, s.cycle));
+    }
+
+    fn print(&self) {
+        let per = |x: f64| x / self.tip_mm.max(1e-9);
+        println!(
+            "demo: joint path per mm of tip path: extensions {:.3} mm/mm, rotations {:.2} deg/mm \
+             (tip path {:.2} mm, extensions {:.2} mm, rotations {:.1} deg in all)",
+            per(self.extension_mm),
+            per(self.rotation_rad.to_degrees()),
+            self.tip_mm,
+            self.extension_mm,
+            self.rotation_rad.to_degrees()
+        );
+        let n = self.model.tube_count();
+        let ranges: Vec<String> = (0..n)
+            .map(|i| {
+                let (lo, hi) = self.rotation_range[i];
+                format!(
+                    "{} {:.1} to {:.1}",
+                    self.model.tube_name(i),
+                    lo.to_degrees(),
+                    hi.to_degrees()
+                )
+            })
+            .collect();
+        println!(
+            "demo: rotations during the moves (deg): {}",
+            ranges.join(", ")
+        );
+        println!(
+            "demo: minimum stability margin along the moves {:.3} N mm/rad",
+            self.min_margin
+        );
+    }
+}
+
 pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let (mut config, text, warnings) = load(&args.config)?;
+    let model = crate::kinematics::Model::from_config(&config)?;
     config.recording.directory = args.record_dir;
     let options = DaemonOptions {
         simulate: true,
@@ -295,7 +409,8 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         println!("demo: starting the daemon on the built-in simulator (six CiA 402 drives, in-process CAN)");
         let daemon = start(options).await?;
         let handle = daemon.handle();
-        let tour = tour(&handle, args.speed).await;
+        let mut stats = TourStats::new(model);
+        let tour = tour(&handle, args.speed, &mut stats).await;
         if let Some(mark) = &tour.as_ref().err() {
             println!("demo: tour stopped: {mark:#}");
         }
@@ -311,12 +426,17 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             results.len(),
             worst
         );
+        stats.print();
         Ok(())
     })
 }
 
 /// enable, home, several move_tip targets around home, home again.
-async fn tour(handle: &LoopHandle, speed: f64) -> anyhow::Result<Vec<(String, f64)>> {
+async fn tour(
+    handle: &LoopHandle,
+    speed: f64,
+    stats: &mut TourStats,
+) -> anyhow::Result<Vec<(String, f64)>> {
     anyhow::ensure!(
         handle.wait_first_status(Duration::from_secs(2)).await,
         "the control loop did not start"
@@ -360,7 +480,11 @@ async fn tour(handle: &LoopHandle, speed: f64) -> anyhow::Result<Vec<(String, f6
             roll_rad: None,
             speed_mm_s: Some(speed),
         });
-        let (outcome, why, took) = motion(handle, command, Duration::from_secs(60)).await?;
+        let (outcome, why, took) = motion_watched(handle, command, Duration::from_secs(60), |s| {
+            stats.sample(Some(s))
+        })
+        .await?;
+        stats.sample(None);
         let s = handle.latest().context("no status")?;
         let error = (s.tip_position_mm - nalgebra::Vector3::from(target)).norm();
         println!(
