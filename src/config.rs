@@ -25,6 +25,9 @@ pub struct Config {
     /// Solver settings of the kinematic model.
     #[serde(default)]
     pub model: ModelConfig,
+    /// The IK's joint metric and secondary objectives (redundancy resolution).
+    #[serde(default)]
+    pub ik: crate::kinematics::IkConfig,
     /// The CAN bus of the drives.
     #[serde(default)]
     pub bus: crate::control::config::BusConfig,
@@ -177,6 +180,7 @@ impl Config {
                 invalid(key, rest)
             })
         };
+        section(self.ik.validate(self.tubes.len()))?;
         section(self.bus.validate())?;
         section(self.control.validate(self.tubes.len()))?;
         if self.control.max_stall_ms >= self.bus.master_heartbeat_timeout_ms as f64 {

@@ -422,6 +422,12 @@ impl Safety {
         let mut joints = *start;
         let mut theta = [0.0; MAX_TUBES];
         theta[..start_theta.len()].copy_from_slice(start_theta);
+        // As the loop does: the near-start objective pulls toward the motion's start.
+        let anchored = IkOptions {
+            anchor: Some(*start),
+            ..*ik_options
+        };
+        let ik_options = &anchored;
         for k in 1..=points {
             let s = k as f64 / points as f64;
             let target = path.target_at(s);

@@ -189,6 +189,9 @@ pub struct TipMotion {
     /// Path speed (1/s).
     s_dot: f64,
     joints: Joints,
+    /// The joints at the start: the IK's near-start objective pulls toward them the whole
+    /// motion, so the free joints do not drift cycle by cycle.
+    start_joints: Joints,
     joint_velocity: [f64; MAX_JOINTS],
     theta: [f64; MAX_TUBES],
     /// |dq/ds| per joint from the last step, for the acceleration bound of the path.
@@ -219,6 +222,7 @@ impl TipMotion {
         TipMotion {
             path,
             limits,
+            start_joints: joints,
             s: 0.0,
             s_dot: 0.0,
             joints,
@@ -276,6 +280,11 @@ impl TipMotion {
         if self.braking && s_dot <= 0.0 {
             return self.at_rest(model, ik_options);
         }
+        let anchored = IkOptions {
+            anchor: Some(self.start_joints),
+            ..*ik_options
+        };
+        let ik_options = &anchored;
         let mut speed_scale = 1.0;
         for _ in 0..SCALING_ATTEMPTS {
             let s_next = (self.s + s_dot * dt).min(1.0);

@@ -134,6 +134,18 @@ pub struct IkOptions {
     pub initial_damping: f64,
     /// Extra starts (spread rotations, mid-travel extensions) tried when a run ends unreachable.
     pub restarts: u32,
+    /// Null-space steps on the secondary objectives ([`super::redundancy`]) once the target
+    /// is reached; 0 leaves the answer where the metric's minimum-norm steps put it.
+    pub null_space_iterations: u32,
+    /// The null-space steps move the joints at most this many times the task distance at the
+    /// start (both in mm, rotations in the joint metric), so a small tip move stays a small
+    /// joint move and a solve that starts on the target does not move.
+    pub null_step_ratio: f64,
+    /// Include the stability and strain margins (finite-difference gradients, 2n equilibria
+    /// per null-space step) in the objective.
+    pub margin_objectives: bool,
+    /// The joints the near-start objective pulls toward; `None`: the solve's initial joints.
+    pub anchor: Option<Joints>,
 }
 
 impl Default for IkOptions {
@@ -145,6 +157,10 @@ impl Default for IkOptions {
             orientation_weight_mm_per_rad: 20.0,
             initial_damping: 1e-3,
             restarts: 0,
+            null_space_iterations: 8,
+            null_step_ratio: 1.0,
+            margin_objectives: true,
+            anchor: None,
         }
     }
 }
@@ -153,9 +169,13 @@ impl IkOptions {
     /// Settings for the 2 ms control loop: a warm solve from the current joints rarely needs
     /// more than 3 iterations; capping them bounds the worst case (an unreachable target) to a
     /// few tens of microseconds. The result is the best feasible configuration found so far.
+    /// Of the secondary objectives only the cheap ones (near the start, away from the travel
+    /// limits), one null-space step per cycle: the margin gradients cost 2n equilibria.
     pub fn control_loop() -> IkOptions {
         IkOptions {
             max_iterations: 6,
+            null_space_iterations: 1,
+            margin_objectives: false,
             ..IkOptions::default()
         }
     }
@@ -246,6 +266,7 @@ pub(crate) fn nearest_seeds(
 }
 
 /// Residual with up to six rows and its size.
+#[derive(Debug, Clone, Copy)]
 pub(crate) struct Residual {
     pub(crate) r: [f64; 6],
     pub(crate) m: usize,
@@ -254,8 +275,41 @@ pub(crate) struct Residual {
     pub(crate) roll_error: f64,
 }
 
+/// The target is reached within the options' tolerances.
+pub(crate) fn reached(r: &Residual, options: &IkOptions) -> bool {
+    r.position_error <= options.position_tolerance_mm
+        && r.direction_error <= options.angle_tolerance_rad
+        && r.roll_error <= options.angle_tolerance_rad
+}
+
+/// Largest null-space step (mm, in the joint metric).
+const MAX_NULL_STEP_MM: f64 = 5.0;
+/// Halvings of a null-space step before the phase stops.
+const NULL_BACKTRACKS: u32 = 5;
+/// LM iterations that bring a null-space step back onto the target.
+const NULL_CORRECTION_ITERATIONS: u32 = 4;
+
+/// The state of a Levenberg-Marquardt run.
+#[derive(Clone, Copy)]
+struct Lm {
+    q: Joints,
+    eq: super::Equilibrium,
+    tip: nalgebra::Isometry3<f64>,
+    res: Residual,
+    cost: f64,
+    /// Residual Jacobian rows (m x 2n) and `J^T J`, from the last refresh.
+    jr: [[f64; MAX_JOINTS]; 6],
+    a: [[f64; MAX_JOINTS]; MAX_JOINTS],
+    /// Damping diagonal (the joint metric, scaled).
+    d: [f64; MAX_JOINTS],
+    lambda: f64,
+    need_jacobian: bool,
+    iterations: u32,
+    converged: bool,
+}
+
 impl Residual {
-    fn cost(&self) -> f64 {
+    pub(crate) fn cost(&self) -> f64 {
         0.5 * self.r[..self.m].iter().map(|v| v * v).sum::<f64>()
     }
 }
@@ -434,7 +488,6 @@ impl Model {
         options: &IkOptions,
     ) -> Result<IkResult, KinError> {
         let n = self.n;
-        let nj = 2 * n;
         let w = options.orientation_weight_mm_per_rad;
         let mut q = *initial;
         self.clamp_to_feasible(&mut q);
@@ -442,96 +495,143 @@ impl Model {
             Some(t) => t,
             None => &q.alpha_rad[..n],
         };
-        let (mut eq, mut tip) = self.pose_only(&q, start_theta)?;
-        let mut res = self.residual(target, &tip, w);
-        let mut cost = res.cost();
-        let mut lambda = options.initial_damping;
-        let mut iterations = 0;
-        let mut jr = [[0.0; MAX_JOINTS]; 6];
-        let mut a = [[0.0; MAX_JOINTS]; MAX_JOINTS];
-        let mut need_jacobian = true;
-        let mut converged = false;
-        let reached = |r: &Residual| {
-            r.position_error <= options.position_tolerance_mm
-                && r.direction_error <= options.angle_tolerance_rad
-                && r.roll_error <= options.angle_tolerance_rad
+        let (eq, tip) = self.pose_only(&q, start_theta)?;
+        let res = self.residual(target, &tip, w);
+        // The task distance at the start (mm, angles in their weight): the null-space budget.
+        let task_distance = res.position_error + w * (res.direction_error + res.roll_error);
+        let mut st = Lm {
+            q,
+            eq,
+            tip,
+            cost: res.cost(),
+            res,
+            jr: [[0.0; MAX_JOINTS]; 6],
+            a: [[0.0; MAX_JOINTS]; MAX_JOINTS],
+            d: [0.0; MAX_JOINTS],
+            lambda: options.initial_damping,
+            need_jacobian: true,
+            iterations: 0,
+            converged: false,
         };
-        while iterations < options.max_iterations {
-            if reached(&res) {
-                converged = true;
+        self.lm_run(target, &mut st, options, options.max_iterations);
+        if options.null_space_iterations > 0 && reached(&st.res, options) {
+            let anchor = options.anchor.unwrap_or(q);
+            let budget = options.null_step_ratio * task_distance;
+            self.null_space_phase(target, &mut st, &anchor, options, budget);
+        }
+        let reachable = reached(&st.res, options);
+        let solution = self.solution_from(st.eq);
+        Ok(IkResult {
+            joints: st.q,
+            solution,
+            converged: st.converged || reachable,
+            reachable,
+            position_error_mm: st.res.position_error,
+            direction_error_rad: st.res.direction_error,
+            roll_error_rad: st.res.roll_error,
+            iterations: st.iterations,
+        })
+    }
+
+    /// The residual Jacobian (m x 2n rows), `J^T J` and the damping diagonal at the state's
+    /// joints: the joint metric `W` scaled to the mean diagonal of `J^T J`, so the damped
+    /// step tends to the `W`-minimum-norm step as the damping falls. `false` when the Jacobian
+    /// fails (at a snap).
+    fn lm_jacobian(&self, target: &IkTarget, st: &mut Lm, w: f64) -> bool {
+        let n = self.n;
+        let nj = 2 * n;
+        let sol = self.solution_light(st.eq, st.tip);
+        let jac = match self.jacobian(&st.q, &sol) {
+            Ok(j) => j,
+            Err(_) => return false,
+        };
+        let z = st.tip.rotation * Vector3::z();
+        for c in 0..nj {
+            let v = jac.linear.column(c);
+            let om = Vector3::new(
+                jac.angular[(0, c)],
+                jac.angular[(1, c)],
+                jac.angular[(2, c)],
+            );
+            st.jr[0][c] = v[0];
+            st.jr[1][c] = v[1];
+            st.jr[2][c] = v[2];
+            if st.res.m == 6 {
+                let d = if target.roll_rad.is_some() {
+                    om
+                } else {
+                    om.cross(&z)
+                };
+                st.jr[3][c] = w * d.x;
+                st.jr[4][c] = w * d.y;
+                st.jr[5][c] = w * d.z;
+            }
+        }
+        for i in 0..nj {
+            for k in i..nj {
+                let s: f64 = (0..st.res.m).map(|r| st.jr[r][i] * st.jr[r][k]).sum();
+                st.a[i][k] = s;
+                st.a[k][i] = s;
+            }
+        }
+        let metric = self.redundancy.metric(n);
+        let trace_a: f64 = (0..nj).map(|i| st.a[i][i]).sum();
+        let trace_w: f64 = metric[..nj].iter().sum();
+        let scale = trace_a / trace_w;
+        for i in 0..nj {
+            st.d[i] = scale * metric[i] + 1e-6;
+        }
+        st.need_jacobian = false;
+        true
+    }
+
+    /// Levenberg-Marquardt iterations on the task from the state, at most `max_iterations`.
+    fn lm_run(&self, target: &IkTarget, st: &mut Lm, options: &IkOptions, max_iterations: u32) {
+        let n = self.n;
+        let nj = 2 * n;
+        let w = options.orientation_weight_mm_per_rad;
+        let mut iterations = 0;
+        while iterations < max_iterations {
+            if reached(&st.res, options) {
+                st.converged = true;
                 break;
             }
             iterations += 1;
             // The Jacobian is refreshed only when the last step converged slowly: near the
             // target the previous one is accurate enough and costs 5x an evaluation.
-            let fresh = need_jacobian;
-            if need_jacobian {
-                let sol = self.solution_light(eq, tip);
-                let jac = match self.jacobian(&q, &sol) {
-                    Ok(j) => j,
-                    Err(_) => break,
-                };
-                // Residual Jacobian rows (m x 2n).
-                let z = tip.rotation * Vector3::z();
-                for c in 0..nj {
-                    let v = jac.linear.column(c);
-                    let om = Vector3::new(
-                        jac.angular[(0, c)],
-                        jac.angular[(1, c)],
-                        jac.angular[(2, c)],
-                    );
-                    jr[0][c] = v[0];
-                    jr[1][c] = v[1];
-                    jr[2][c] = v[2];
-                    if res.m == 6 {
-                        let d = if target.roll_rad.is_some() {
-                            om
-                        } else {
-                            om.cross(&z)
-                        };
-                        jr[3][c] = w * d.x;
-                        jr[4][c] = w * d.y;
-                        jr[5][c] = w * d.z;
-                    }
-                }
-                for i in 0..nj {
-                    for k in i..nj {
-                        let s: f64 = (0..res.m).map(|r| jr[r][i] * jr[r][k]).sum();
-                        a[i][k] = s;
-                        a[k][i] = s;
-                    }
-                }
-                need_jacobian = false;
+            let fresh = st.need_jacobian;
+            if st.need_jacobian && !self.lm_jacobian(target, st, w) {
+                break;
             }
             let mut g = [0.0; MAX_JOINTS];
             for i in 0..nj {
-                g[i] = (0..res.m).map(|r| jr[r][i] * res.r[r]).sum();
+                g[i] = (0..st.res.m).map(|r| st.jr[r][i] * st.res.r[r]).sum();
             }
             let gmax = g[..nj].iter().fold(0.0f64, |m, v| m.max(v.abs()));
             if gmax < 1e-15 {
                 if !fresh {
-                    need_jacobian = true;
+                    st.need_jacobian = true;
                     continue;
                 }
-                converged = true; // stationary: a local minimum of the residual
+                st.converged = true; // stationary: a local minimum of the residual
                 break;
             }
             let mut accepted = false;
             let mut stalled = false;
             for _ in 0..12 {
-                let mut damped = a;
+                let mut damped = st.a;
                 for (i, row) in damped.iter_mut().enumerate().take(nj) {
-                    row[i] += lambda * (a[i][i] + 1e-6);
+                    row[i] += st.lambda * st.d[i];
                 }
-                let Some(dq) = self.constrained_step(&damped, &g, &q) else {
-                    lambda *= 10.0;
+                let Some(dq) = self.constrained_step(&damped, &g, &st.q) else {
+                    st.lambda *= 10.0;
                     continue;
                 };
                 if dq[..nj].iter().any(|v| !v.is_finite()) {
-                    lambda *= 10.0;
+                    st.lambda *= 10.0;
                     continue;
                 }
-                let mut trial = q;
+                let mut trial = st.q;
                 for i in 0..n {
                     trial.beta_mm[i] += dq[i];
                     trial.alpha_rad[i] += dq[n + i];
@@ -539,55 +639,172 @@ impl Model {
                 self.clamp_to_feasible(&mut trial);
                 let moved = (0..n)
                     .map(|i| {
-                        (trial.beta_mm[i] - q.beta_mm[i])
+                        (trial.beta_mm[i] - st.q.beta_mm[i])
                             .abs()
-                            .max((trial.alpha_rad[i] - q.alpha_rad[i]).abs())
+                            .max((trial.alpha_rad[i] - st.q.alpha_rad[i]).abs())
                     })
                     .fold(0.0, f64::max);
                 if moved < 1e-14 {
                     stalled = true;
                     break;
                 }
-                if let Ok((teq, ttip)) = self.pose_only(&trial, &eq.theta_rad[..n]) {
+                if let Ok((teq, ttip)) = self.pose_only(&trial, &st.eq.theta_rad[..n]) {
                     let tres = self.residual(target, &ttip, w);
                     let tcost = tres.cost();
-                    if tcost < cost {
-                        need_jacobian = tcost > 1e-4 * cost;
-                        q = trial;
-                        eq = teq;
-                        tip = ttip;
-                        res = tres;
-                        cost = tcost;
-                        lambda = (lambda * 0.1).max(1e-12);
+                    if tcost < st.cost {
+                        st.need_jacobian = tcost > 1e-4 * st.cost;
+                        st.q = trial;
+                        st.eq = teq;
+                        st.tip = ttip;
+                        st.res = tres;
+                        st.cost = tcost;
+                        // The floor keeps the metric's share of the step well defined (the
+                        // null space of J^T J is decided by the damping alone).
+                        st.lambda = (st.lambda * 0.1).max(1e-9);
                         accepted = true;
                         break;
                     }
                 }
-                lambda *= 10.0;
+                st.lambda *= 10.0;
             }
             if !accepted && !fresh {
-                need_jacobian = true;
-                lambda = options.initial_damping;
+                st.need_jacobian = true;
+                st.lambda = options.initial_damping;
                 continue;
             }
             if !accepted {
                 // No descent even with heavy damping: a local minimum (or a bound) stops us.
-                converged = stalled || lambda > 1e6;
+                st.converged = stalled || st.lambda > 1e6;
                 break;
             }
         }
-        let reachable = reached(&res);
-        let solution = self.solution_from(eq);
-        Ok(IkResult {
-            joints: q,
-            solution,
-            converged: converged || reachable,
-            reachable,
-            position_error_mm: res.position_error,
-            direction_error_rad: res.direction_error,
-            roll_error_rad: res.roll_error,
-            iterations,
-        })
+        st.iterations += iterations;
+    }
+
+    /// Once the target is reached: steps down the secondary objective in the `W`-weighted null
+    /// space of the task Jacobian, `dq = -t N W^-1 grad f` with
+    /// `N = I - W^-1 J^T (J W^-1 J^T)^-1 J`, each corrected back onto the target by a few LM
+    /// iterations and kept only when the target is still reached and `f` fell (halving `t`
+    /// otherwise). The joints move at most `budget` (mm, in the metric) in all.
+    fn null_space_phase(
+        &self,
+        target: &IkTarget,
+        st: &mut Lm,
+        anchor: &Joints,
+        options: &IkOptions,
+        mut budget: f64,
+    ) {
+        let n = self.n;
+        let nj = 2 * n;
+        let m = st.res.m;
+        let margins = options.margin_objectives;
+        let r = &self.redundancy;
+        if !r.has_objectives(margins) || m >= nj {
+            return;
+        }
+        let w = options.orientation_weight_mm_per_rad;
+        let metric = r.metric(n);
+        let mut f = self.objective(&st.q, &st.eq, anchor, margins);
+        for k in 0..options.null_space_iterations {
+            if budget.is_nan() || budget <= 1e-9 {
+                break;
+            }
+            // The LM's last Jacobian is a few small steps old: the loop's solve projects with
+            // it; the off-loop solves take a fresh one after the first null-space step.
+            if (st.need_jacobian || (k > 0 && options.margin_objectives))
+                && !self.lm_jacobian(target, st, w)
+            {
+                break;
+            }
+            let Some(grad) = self.objective_gradient(&st.q, &st.eq, anchor, margins) else {
+                break;
+            };
+            let mut z = [0.0; MAX_JOINTS];
+            for i in 0..nj {
+                z[i] = -grad[i] / metric[i];
+            }
+            // u = (J W^-1 J^T)^-1 J z, regularised for a rank-deficient task (a direction).
+            let mut jwj = [[0.0; 6]; 6];
+            let mut jz = [0.0; 6];
+            for a in 0..m {
+                jz[a] = (0..nj).map(|c| st.jr[a][c] * z[c]).sum();
+                for b in a..m {
+                    let s: f64 = (0..nj).map(|c| st.jr[a][c] * st.jr[b][c] / metric[c]).sum();
+                    jwj[a][b] = s;
+                    jwj[b][a] = s;
+                }
+            }
+            let trace: f64 = (0..m).map(|a| jwj[a][a]).sum();
+            for (a, row) in jwj.iter_mut().enumerate().take(m) {
+                row[a] += 1e-10 * trace + 1e-300;
+            }
+            let Some(u) = cholesky_solve(&jwj, m, &jz) else {
+                break;
+            };
+            let mut dir = z;
+            for c in 0..nj {
+                dir[c] -= (0..m).map(|a| st.jr[a][c] * u[a]).sum::<f64>() / metric[c];
+            }
+            let norm = (0..nj)
+                .map(|c| metric[c] * dir[c] * dir[c])
+                .sum::<f64>()
+                .sqrt();
+            if norm.is_nan() || norm <= 1e-12 || norm.is_infinite() {
+                break;
+            }
+            // The near-start term's Newton step, within the budget and the step cap.
+            let mut t = (1.0 / r.weight_near_start.max(1e-3))
+                .min(budget / norm)
+                .min(MAX_NULL_STEP_MM / norm);
+            let mut accepted = false;
+            for _ in 0..NULL_BACKTRACKS {
+                let mut q = st.q;
+                for i in 0..n {
+                    q.beta_mm[i] += t * dir[i];
+                    q.alpha_rad[i] += t * dir[n + i];
+                }
+                self.clamp_to_feasible(&mut q);
+                if let Ok((eq, tip)) = self.pose_only(&q, &st.eq.theta_rad[..n]) {
+                    let res = self.residual(target, &tip, w);
+                    let mut trial = Lm {
+                        q,
+                        eq,
+                        tip,
+                        cost: res.cost(),
+                        res,
+                        iterations: 0,
+                        converged: false,
+                        ..*st
+                    };
+                    self.lm_run(target, &mut trial, options, NULL_CORRECTION_ITERATIONS);
+                    st.iterations += trial.iterations;
+                    if reached(&trial.res, options) {
+                        let ft = self.objective(&trial.q, &trial.eq, anchor, margins);
+                        if ft < f - 1e-12 * (1.0 + f.abs()) {
+                            let moved = (0..n)
+                                .map(|i| {
+                                    let db = trial.q.beta_mm[i] - st.q.beta_mm[i];
+                                    let da = trial.q.alpha_rad[i] - st.q.alpha_rad[i];
+                                    metric[i] * db * db + metric[n + i] * da * da
+                                })
+                                .sum::<f64>()
+                                .sqrt();
+                            budget -= moved;
+                            trial.iterations = st.iterations;
+                            trial.converged = true;
+                            *st = trial;
+                            f = ft;
+                            accepted = true;
+                            break;
+                        }
+                    }
+                }
+                t *= 0.5;
+            }
+            if !accepted {
+                break;
+            }
+        }
     }
 
     /// The joint constraints as rows `c . beta <= b`: travel bounds, base order, tip order.

@@ -66,8 +66,11 @@ impl Model {
     ) -> Result<PathIk, KinError> {
         self.check_joints(start)?;
         let n = self.n;
+        // Every candidate's null-space objective pulls toward the start, whatever seed it
+        // came from: the nearer answer is the shorter, likelier consistent path.
         let single = IkOptions {
             restarts: 0,
+            anchor: Some(*start),
             ..*options
         };
         // The start itself: path-consistent by definition.
@@ -118,7 +121,7 @@ impl Model {
             let Ok(candidate) = candidate else { continue };
             best.candidates += 1;
             iterations += candidate.iterations;
-            let v = self.walk_candidate(target, start, start_theta, candidate, options, path);
+            let v = self.walk_candidate(target, start, start_theta, candidate, &single, path);
             iterations += v.iterations;
             if let Some(s) = v.snap {
                 let err = candidate.position_error_mm + candidate.direction_error_rad;

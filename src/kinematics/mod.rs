@@ -10,7 +10,8 @@
 //! Layout: [`tubes`] (the model and its precomputed stiffnesses), [`joints`] (joint values and
 //! the feasible set), [`regions`], [`energy`] (energy, gradient, Hessian, equilibrium),
 //! [`forward`], [`jacobian`], [`ik`], [`safety`], [`path`] (the equilibrium followed along a
-//! joint-space line: continuation and snaps), [`branches`] (other stable equilibria at the same
+//! joint-space line: continuation and snaps), [`redundancy`] (the IK's joint metric and
+//! null-space objectives), [`branches`] (other stable equilibria at the same
 //! joints), and `linalg` (small fixed-size solvers).
 
 // Dense small-matrix numerics read best as index loops over the leading n x n block.
@@ -25,6 +26,7 @@ pub mod jacobian;
 pub mod joints;
 mod linalg;
 pub mod path;
+pub mod redundancy;
 pub mod regions;
 pub mod safety;
 pub mod tubes;
@@ -37,6 +39,7 @@ pub use ik_path::PathIk;
 pub use jacobian::Jacobian;
 pub use joints::{Joints, LimitError};
 pub use path::{PathOptions, PathOutcome, Snap, SnapKind};
+pub use redundancy::{IkConfig, Redundancy};
 pub use regions::{Region, Regions};
 pub use safety::{DesignCheck, PairStability, TubeDesign};
 pub use tubes::{Model, Tube};

@@ -63,6 +63,8 @@ pub struct Model {
     pub(crate) tubes: [Tube; MAX_TUBES],
     pub(crate) n: usize,
     pub(crate) settings: ModelConfig,
+    /// The IK's joint metric and secondary objectives (`[ik]`).
+    pub(crate) redundancy: super::redundancy::Redundancy,
     names: Vec<String>,
 }
 
@@ -82,13 +84,16 @@ impl Model {
             tubes: out,
             n: tubes.len(),
             settings,
+            redundancy: super::redundancy::Redundancy::default(),
             names: tubes.iter().enumerate().map(|(i, t)| t.label(i)).collect(),
         })
     }
 
-    /// The model of a loaded configuration.
+    /// The model of a loaded configuration, with its `[ik]` metric and objectives.
     pub fn from_config(config: &crate::config::Config) -> Result<Model, KinError> {
-        Model::new(&config.tubes, config.model)
+        let n = config.tubes.len();
+        config.ik.validate(n).map_err(KinError::Config)?;
+        Model::new(&config.tubes, config.model)?.with_redundancy(config.ik.redundancy(n))
     }
 
     /// Number of tubes.
