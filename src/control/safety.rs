@@ -422,9 +422,13 @@ impl Safety {
         let mut joints = *start;
         let mut theta = [0.0; MAX_TUBES];
         theta[..start_theta.len()].copy_from_slice(start_theta);
-        // As the loop does: the near-start objective pulls toward the motion's start.
+        // The loop's choice of joints is what is checked: its objectives (near the motion's
+        // start, away from the travel limits; not the margins, which the loop does not steer).
+        let loop_like = IkOptions::control_loop();
         let anchored = IkOptions {
             anchor: Some(*start),
+            null_space_iterations: loop_like.null_space_iterations,
+            margin_objectives: loop_like.margin_objectives,
             ..*ik_options
         };
         let ik_options = &anchored;
