@@ -280,8 +280,10 @@ fn ik_section_values_are_validated_with_key_and_range() {
     assert!(e.contains("weight_nearness"), "{e}");
     // Built by hand, the same rules hold.
     let m = model();
-    let mut r = Redundancy::default();
-    r.weight_travel = f64::NAN;
+    let r = Redundancy {
+        weight_travel: f64::NAN,
+        ..Redundancy::default()
+    };
     assert!(m.clone().with_redundancy(r).is_err());
     let mut r = Redundancy::default();
     r.rotation_mm_per_rad[5] = f64::INFINITY;
