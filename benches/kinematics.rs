@@ -1,6 +1,7 @@
 //! Criterion benches of the control loop's kinematics on the three-tube bench model:
-//! forward kinematics (equilibrium + tip pose), the Jacobian, warm IK (target 0.1 mm away) and
-//! cold IK (from the home configuration, and from the seed table).
+//! forward kinematics (equilibrium + tip pose), the Jacobian, warm IK (target 0.1 mm away, with
+//! and without the null-space objectives; the loop's 0.01 mm solve) and cold IK (from the home
+//! configuration, and from the seed table).
 
 use std::hint::black_box;
 
@@ -65,6 +66,26 @@ fn bench(c: &mut Criterion) {
         b.iter(|| m.inverse_cold(black_box(&target), &seeds, &opts).unwrap())
     });
 
+    // The loop's warm IK alone (metric, one null-space step on the cheap objectives).
+    c.bench_function("ik_warm_control_loop_0.01mm", |b| {
+        let mut step = IkTarget::from_solution(&sol, false, false);
+        step.position_mm.x += 0.01;
+        b.iter(|| {
+            m.inverse(black_box(&step), &q, Some(sol.theta()), &loop_opts)
+                .unwrap()
+        })
+    });
+    // The off-loop warm solve without secondary objectives: the metric's minimum-norm answer.
+    let bare = IkOptions {
+        null_space_iterations: 0,
+        ..IkOptions::default()
+    };
+    c.bench_function("ik_warm_position_0.1mm_no_objectives", |b| {
+        b.iter(|| {
+            m.inverse(black_box(&near), &q, Some(sol.theta()), &bare)
+                .unwrap()
+        })
+    });
     // The loop's solve: warm IK plus the continuation step from the commanded joints.
     let path = PathOptions::default();
     c.bench_function("ik_warm_on_path_control_loop_0.01mm", |b| {
