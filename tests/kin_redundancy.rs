@@ -83,7 +83,8 @@ fn loop_along_line(m: &Model, start: &Joints, d: [f64; 3], length_mm: f64, steps
 /// 1 mm of position-only tip motion from the home pose, in each axis direction: the loop's
 /// warm solves and the off-loop solve both move every rotation by at most 6 degrees and every
 /// extension by at most 3 mm (the worst, 1 mm toward the plate, takes 2.8 mm and 4.7 degrees).
-/// The old metric (1 rad weighs as much as 1 mm) turns a rotation by 47 degrees for that move,
+/// The old solver (commit 722c5ea, Marquardt damping) fails it: 11.7 degrees for 1 mm in +y.
+/// A plain metric (1 rad weighs as much as 1 mm) turns a rotation by 47 degrees for 1 mm in -z,
 /// checked below so this bound is known to bite.
 #[test]
 fn a_small_tip_move_gives_a_small_joint_move() {
