@@ -33,6 +33,9 @@ pub struct Config {
     /// Solver settings of the kinematic model.
     #[serde(default)]
     pub model: ModelConfig,
+    /// The IK's joint metric and secondary objectives (redundancy resolution).
+    #[serde(default)]
+    pub ik: crate::kinematics::IkConfig,
     /// The CAN bus of the drives.
     #[serde(default)]
     pub bus: crate::drives::BusConfig,
@@ -82,9 +85,11 @@ impl From<InvalidKey> for ConfigError {
 
 // Here rather than in `kinematics`, which knows only its own sections and not the whole file.
 impl Model {
-    /// The model of a loaded configuration.
+    /// The model of a loaded configuration, with its `[ik]` metric and objectives.
     pub fn from_config(config: &Config) -> Result<Model, KinError> {
-        Model::new(&config.tubes, config.model)
+        let n = config.tubes.len();
+        config.ik.validate(n).map_err(KinError::Config)?;
+        Model::new(&config.tubes, config.model)?.with_redundancy(config.ik.redundancy(n))
     }
 }
 
@@ -124,6 +129,7 @@ impl Config {
                 invalid(key, rest)
             })
         };
+        section(self.ik.validate(self.tubes.len()))?;
         section(self.bus.validate())?;
         section(self.control.validate(self.tubes.len()))?;
         if self.control.max_stall_ms >= self.bus.master_heartbeat_timeout_ms as f64 {

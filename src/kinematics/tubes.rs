@@ -65,6 +65,8 @@ pub struct Model {
     pub(crate) tubes: [Tube; MAX_TUBES],
     pub(crate) n: usize,
     pub(crate) settings: ModelConfig,
+    /// The IK's joint metric and secondary objectives (`[ik]`).
+    pub(crate) redundancy: super::redundancy::Redundancy,
     names: Vec<String>,
 }
 
@@ -84,6 +86,7 @@ impl Model {
             tubes: out,
             n: tubes.len(),
             settings,
+            redundancy: super::redundancy::Redundancy::default(),
             names: tubes.iter().enumerate().map(|(i, t)| t.label(i)).collect(),
         })
     }
