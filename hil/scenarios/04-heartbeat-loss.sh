@@ -10,7 +10,7 @@
 #   3. The fault does not clear while the heartbeat is still missing: `reset-fault` is refused
 #      naming node 5, and after it and `enable` the daemon is still in fault and cannot be moved.
 # The host check measures on candump's log that the quick stop was commanded after the
-# consumer time (bus.heartbeat_timeout_ms: 1000 ms in the guest) since node 5's last heartbeat and within two
+# consumer time (bus.heartbeat_timeout_ms: 2500 ms in the guest) since node 5's last heartbeat and within two
 # SYNC periods past it, with every drive in quick stop within two periods of that command.
 # Why: a drive that is silent for its heartbeat may be dead; the tubes must not go on moving on
 # the word of the others, nor stop on a heartbeat that was only late.
