@@ -215,13 +215,14 @@ impl SimNode {
                 self.sdo.reset();
             }
         }
-        self.drive.finish(now, out);
+        // The node's own time, which never goes back (a frame may be stamped before the last tick).
+        self.drive.finish(self.drive.now, out);
     }
 
     /// Let time pass up to `now` (motion, heartbeats, delayed responses, scheduled faults).
     pub fn tick(&mut self, now: Instant, out: &mut Vec<Frame>) {
         self.drive.begin(now);
-        self.drive.finish(now, out);
+        self.drive.finish(self.drive.now, out);
     }
 
     pub fn nmt_state(&self) -> NmtState {

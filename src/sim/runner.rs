@@ -34,9 +34,6 @@ fn arrival(stamp: Timestamp, now: Instant, wall_now: Timestamp) -> Instant {
     now.checked_sub(age).unwrap_or(now)
 }
 
-/// Most frames read before the nodes' time advances (a backlog is read first, see `run`).
-const MAX_FRAMES_PER_TICK: usize = 4096;
-
 /// How often the nodes' time advances when the bus is quiet.
 const TICK: Duration = Duration::from_millis(1);
 
@@ -141,35 +138,33 @@ impl SimRunner {
                 self.inject(inj);
             }
             let wait = TICK.saturating_sub(last_tick.elapsed());
-            // Everything that has already arrived is read, each frame at the time it arrived,
-            // before time advances: a simulator starved for a while (a loaded host, an emulated
-            // guest) would otherwise judge the heartbeat consumer's timeout with the master's
-            // heartbeats still in its socket queue, and fault on a master that never went
-            // silent (seen in the HIL guest: EMCY 0x8130 with no gap over 170 ms on the bus).
-            // Bounded, so a flood cannot hold time still.
-            let mut next = self.bus.recv_timeout(wait);
-            for _ in 0..MAX_FRAMES_PER_TICK {
-                match next {
-                    Ok(Some(rx)) => {
-                        let at = arrival(rx.timestamp, Instant::now(), Timestamp::now());
-                        for node in &mut self.nodes {
-                            node.handle(&rx.frame, at, &mut out);
-                        }
+            // Each frame is handled at the time it arrived, and the nodes' time advances only
+            // as far as what has been read while frames are waiting: a simulator starved for a
+            // while (a loaded host, an emulated guest) would otherwise judge its heartbeat
+            // consumer at the present with the master's heartbeats still in its socket queue,
+            // and fault on a master that never went silent (seen in the HIL guest: EMCY 0x8130
+            // with no gap over 170 ms on the bus). One frame per turn, so what it answers goes
+            // out at once, however long the backlog.
+            let read_up_to = match self.bus.recv_timeout(wait) {
+                Ok(Some(rx)) => {
+                    let at = arrival(rx.timestamp, Instant::now(), Timestamp::now());
+                    for node in &mut self.nodes {
+                        node.handle(&rx.frame, at, &mut out);
                     }
-                    Ok(None) => break,
-                    Err(e) if e.is_recoverable() => {
-                        tracing::warn!(error = %e, "simulator bus reported an error");
-                        break;
-                    }
-                    Err(e) => return Err(bus_err(e)),
+                    at
                 }
-                next = self.bus.try_recv();
-            }
+                Ok(None) => Instant::now(),
+                Err(e) if e.is_recoverable() => {
+                    tracing::warn!(error = %e, "simulator bus reported an error");
+                    Instant::now()
+                }
+                Err(e) => return Err(bus_err(e)),
+            };
             let now = Instant::now();
             if now.duration_since(last_tick) >= TICK {
                 last_tick = now;
                 for node in &mut self.nodes {
-                    node.tick(now, &mut out);
+                    node.tick(read_up_to, &mut out);
                 }
             }
             for f in out.drain(..) {
