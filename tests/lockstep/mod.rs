@@ -1,0 +1,314 @@
+//! The master's cycle against the simulated drives in lockstep: one thread, a scripted clock,
+//! every frame handed over by hand, and chosen TPDOs delayed or dropped for chosen cycles.
+//!
+//! The seam is a [`Bus`] whose far side is the simulated nodes themselves ([`SimNode`], sans-IO):
+//! a frame the master sends is handled by every node at once, at the scripted time, and what the
+//! nodes answer waits in the master's receive queue until its next `receive`. Nothing runs
+//! between two calls of the test, so a cycle's outcome depends on the script alone.
+//!
+//! Bring-up is `DriveNetwork::bring_up` as the daemon runs it (blocking, on the wall clock; the
+//! nodes answer within the master's `send`, so it never waits for them). The scripted clock
+//! starts after it: cycle `k` runs at `base + k * cycle`.
+#![allow(dead_code)]
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use cannula::can::{Bus, CanError, Frame, Received, Timestamp};
+use cannula::canopen::cob;
+use cannula::canopen::pdo::{CspCommand, CspFeedback};
+use cannula::cia402::AxisConfig;
+use cannula::drives::{DriveEvent, DriveNetwork, NetworkConfig};
+use cannula::sim::config::default_axes;
+use cannula::sim::{NodeConfig, SimNode};
+
+pub const CYCLE: Duration = Duration::from_millis(2);
+
+/// What happens to one drive's TPDO1 answering one cycle's SYNC.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fate {
+    /// It reaches the master `n` cycles late: not at the next cycle's receive but `n` later.
+    Late(usize),
+    /// It never reaches the master.
+    Lost,
+}
+
+/// The far side of the bus: the simulated drives, the clock they read and the master's queue.
+struct Wire {
+    nodes: Vec<SimNode>,
+    /// The scripted time; `None` during bring-up, when the nodes read the wall clock as the
+    /// master does.
+    clock: Option<Instant>,
+    cycle: usize,
+    /// Frames for the master's next receive, in bus order.
+    to_master: VecDeque<Frame>,
+    /// Late frames and the cycle at whose receive they arrive.
+    held: Vec<(usize, Frame)>,
+    /// (node, cycle of the SYNC, fate) for TPDO1s.
+    script: Vec<(u8, usize, Fate)>,
+    /// Every frame the master sent since the scripted clock started, with its cycle.
+    sent: Vec<(usize, Frame)>,
+    out: Vec<Frame>,
+}
+
+impl Wire {
+    fn now(&self) -> Instant {
+        self.clock.unwrap_or_else(Instant::now)
+    }
+
+    /// Frames the nodes produced go to the master, except a scripted TPDO1.
+    fn route_out(&mut self) {
+        for frame in std::mem::take(&mut self.out) {
+            let id = frame.id();
+            let scripted = self.clock.is_some();
+            let fate = self
+                .script
+                .iter()
+                .filter(|_| scripted)
+                .find(|&&(node, cycle, _)| id == cob::TPDO1 + node as u16 && cycle == self.cycle)
+                .map(|&(_, _, fate)| fate);
+            // A drive sends its frames in order: one behind a late one waits behind it.
+            let behind = self
+                .held
+                .iter()
+                .filter(|(_, f)| f.id() == id)
+                .map(|&(due, _)| due)
+                .max();
+            match fate {
+                None => match behind {
+                    Some(due) => self.held.push((due, frame)),
+                    None => self.to_master.push_back(frame),
+                },
+                Some(Fate::Lost) => {}
+                Some(Fate::Late(n)) => {
+                    let due = behind.unwrap_or(0).max(self.cycle + 1 + n);
+                    self.held.push((due, frame));
+                }
+            }
+        }
+    }
+
+    fn tick(&mut self) {
+        let now = self.now();
+        let mut out = std::mem::take(&mut self.out);
+        for node in &mut self.nodes {
+            node.tick(now, &mut out);
+        }
+        self.out = out;
+        self.route_out();
+    }
+}
+
+fn lock(wire: &Mutex<Wire>) -> MutexGuard<'_, Wire> {
+    // One thread: nothing can hold the lock while it panics and leave the wire inconsistent.
+    wire.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The master's end of the wire. (A `Bus` must be `Send`, hence the mutex; only this thread
+/// ever takes it.)
+struct LockstepBus {
+    wire: Arc<Mutex<Wire>>,
+}
+
+impl Bus for LockstepBus {
+    fn send(&mut self, frame: &Frame) -> Result<(), CanError> {
+        let mut w = lock(&self.wire);
+        let now = w.now();
+        if w.clock.is_some() {
+            let cycle = w.cycle;
+            w.sent.push((cycle, *frame));
+        }
+        let mut out = std::mem::take(&mut w.out);
+        for node in &mut w.nodes {
+            node.handle(frame, now, &mut out);
+        }
+        w.out = out;
+        w.route_out();
+        Ok(())
+    }
+
+    fn try_recv(&mut self) -> Result<Option<Received>, CanError> {
+        Ok(lock(&self.wire)
+            .to_master
+            .pop_front()
+            .map(|frame| Received {
+                frame,
+                timestamp: Timestamp::from_nanos(0),
+            }))
+    }
+
+    /// Bring-up's blocking receive: lets the nodes' time pass instead of waiting.
+    fn recv_timeout(&mut self, _timeout: Duration) -> Result<Option<Received>, CanError> {
+        {
+            let mut w = lock(&self.wire);
+            if w.to_master.is_empty() {
+                w.tick();
+            }
+        }
+        self.try_recv()
+    }
+
+    fn name(&self) -> &str {
+        "lockstep"
+    }
+}
+
+fn is_rpdo1(id: u16) -> bool {
+    (cob::RPDO1 + 1..=cob::RPDO1 + 0x7F).contains(&id)
+}
+
+/// What the master put on the bus in one cycle, decoded.
+#[derive(Debug)]
+pub struct Sent {
+    pub cycle: usize,
+    /// (node, RPDO1) in the order sent.
+    pub rpdos: Vec<(u8, CspCommand)>,
+    /// Every frame sent, raw, in order.
+    pub frames: Vec<Frame>,
+    /// The events the master's receive reported this cycle.
+    pub events: Vec<DriveEvent>,
+}
+
+impl Sent {
+    /// The RPDO1 sent to `node` this cycle; panics unless exactly one was.
+    pub fn rpdo(&self, node: u8) -> CspCommand {
+        let mut them = self.rpdos.iter().filter(|(n, _)| *n == node);
+        match (them.next(), them.next()) {
+            (Some(&(_, cmd)), None) => cmd,
+            _ => panic!(
+                "cycle {}: not exactly one RPDO1 to node {node}: {self:?}",
+                self.cycle
+            ),
+        }
+    }
+}
+
+pub struct Lockstep {
+    pub net: DriveNetwork,
+    wire: Arc<Mutex<Wire>>,
+    base: Instant,
+    pub axes: Vec<AxisConfig>,
+}
+
+impl Lockstep {
+    /// The bench's six simulated drives (nodes 1-6) and a master brought up to operation enabled.
+    pub fn new() -> Lockstep {
+        let axes = default_axes();
+        let powered_on = Instant::now();
+        let nodes = axes
+            .iter()
+            .map(|axis| SimNode::new(NodeConfig::new(axis.clone()), powered_on).unwrap())
+            .collect();
+        let wire = Arc::new(Mutex::new(Wire {
+            nodes,
+            clock: None,
+            cycle: 0,
+            to_master: VecDeque::new(),
+            held: Vec::new(),
+            script: Vec::new(),
+            sent: Vec::new(),
+            out: Vec::new(),
+        }));
+        let config = NetworkConfig::from_axes(&axes, CYCLE).unwrap();
+        let bus = LockstepBus { wire: wire.clone() };
+        let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
+        net.bring_up().unwrap();
+        let base = Instant::now();
+        // What the nodes answered to bring-up's last cycle arrives at the first receive.
+        lock(&wire).clock = Some(base);
+        Lockstep {
+            net,
+            wire,
+            base,
+            axes,
+        }
+    }
+
+    /// The TPDO1 of `node` answering the SYNC of `cycle` meets `fate`.
+    pub fn script(&mut self, node: u8, cycle: usize, fate: Fate) {
+        lock(&self.wire).script.push((node, cycle, fate));
+    }
+
+    /// The cycle the next [`cycle`](Self::cycle) call runs.
+    pub fn next_cycle(&self) -> usize {
+        lock(&self.wire).cycle
+    }
+
+    /// The scripted time of cycle `k`.
+    pub fn time_of(&self, k: usize) -> Instant {
+        self.base + CYCLE * k as u32
+    }
+
+    /// One cycle as the control loop runs it: the nodes' time passes to this cycle's instant,
+    /// late frames due now arrive, the master receives, `decide` acts on what it saw (the
+    /// control step), and the master transmits its RPDOs and SYNC, which the nodes handle.
+    pub fn cycle(&mut self, decide: impl FnOnce(&mut DriveNetwork)) -> Sent {
+        let k = self.next_cycle();
+        let now = self.time_of(k);
+        {
+            let mut w = lock(&self.wire);
+            w.clock = Some(now);
+            w.tick();
+            let (due, later): (Vec<_>, Vec<_>) = std::mem::take(&mut w.held)
+                .into_iter()
+                .partition(|&(at, _)| at <= k);
+            w.held = later;
+            // Late frames are older than what the last cycle's SYNC brought: they come first.
+            for (_, frame) in due.into_iter().rev() {
+                w.to_master.push_front(frame);
+            }
+        }
+        self.net.receive(now).unwrap();
+        let events = self.net.events().to_vec();
+        decide(&mut self.net);
+        self.net.transmit(now).unwrap();
+        let mut w = lock(&self.wire);
+        w.cycle += 1;
+        let frames: Vec<Frame> = w
+            .sent
+            .iter()
+            .filter(|(c, _)| *c == k)
+            .map(|&(_, f)| f)
+            .collect();
+        let rpdos = frames
+            .iter()
+            .filter(|f| is_rpdo1(f.id()))
+            .map(|f| ((f.id() - cob::RPDO1) as u8, CspCommand::decode(f).unwrap()))
+            .collect();
+        Sent {
+            cycle: k,
+            rpdos,
+            frames,
+            events,
+        }
+    }
+
+    /// Run cycles with nothing decided.
+    pub fn idle(&mut self, n: usize) -> Vec<Sent> {
+        (0..n).map(|_| self.cycle(|_| {})).collect()
+    }
+
+    /// Apply `f` to the simulated node `node` (to inject a fault, read its state).
+    pub fn node<R>(&self, node: u8, f: impl FnOnce(&mut SimNode) -> R) -> R {
+        let mut w = lock(&self.wire);
+        let n = w
+            .nodes
+            .iter_mut()
+            .find(|n| n.node_id() == node)
+            .expect("a simulated node");
+        f(n)
+    }
+
+    /// TPDO1s of `node` waiting for the master (queued or held late), decoded.
+    pub fn in_flight(&self, node: u8) -> Vec<CspFeedback> {
+        let w = lock(&self.wire);
+        let id = cob::TPDO1 + node as u16;
+        w.to_master
+            .iter()
+            .chain(w.held.iter().map(|(_, f)| f))
+            .filter(|f| f.id() == id)
+            .map(|f| CspFeedback::decode(f).unwrap())
+            .collect()
+    }
+}
