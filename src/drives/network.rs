@@ -1203,32 +1203,6 @@ mod tests {
         assert_eq!(interpolation_period(Duration::from_micros(250)), (250, -6));
     }
 
-    /// Found in the HIL guest, where a drive's TPDO can come a cycle late: `enable` re-arms
-    /// every drive with `reset_fault`, and the cycle after it, with no fresh statusword, sent
-    /// disable voltage (the new state driver had sent nothing) and dropped enabled drives.
-    #[test]
-    fn reset_fault_keeps_an_enabled_drive_enabled_while_its_statusword_is_late() {
-        let bus = crate::can::inproc::InprocBus::new("network-reset-fault-late-tpdo");
-        let node = NodeId::new(1).unwrap();
-        let config = NetworkConfig::new(vec![node], Duration::from_millis(2));
-        let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
-        let now = Instant::now();
-        let d = &mut net.drives[0];
-        d.enable = true;
-        d.statusword = Some(0x1237); // operation enabled
-        d.fresh = true;
-        assert_eq!(net.next_command(0, now).controlword, 0x0F);
-        net.reset_fault(1).unwrap();
-        // No TPDO this cycle: the drive is still enabled as far as anyone knows.
-        assert_eq!(net.next_command(0, now).controlword, 0x0F);
-        // Its (late) statusword arrives: still operation enabled, still held there.
-        net.drives[0].fresh = true;
-        assert_eq!(net.next_command(0, now).controlword, 0x0F);
-        // A drive the master stops enabling is sent disable voltage at once.
-        net.disable(1).unwrap();
-        assert_eq!(net.next_command(0, now).controlword, 0x00);
-    }
-
     /// Another master's frames are refused before bring-up; drives' own frames are not.
     #[test]
     fn listen_for_master_hears_another_masters_sync_and_heartbeat_but_not_drives() {
@@ -1268,30 +1242,5 @@ mod tests {
                 r => panic!("0x{id:03X}: {r:?}"),
             }
         }
-    }
-
-    /// Found in the HIL guest: a drive's EMCY arrived in a cycle without its TPDO, and the
-    /// quick stop decided on it waited two cycles for a fresh statusword, the drives following
-    /// their targets meanwhile.
-    #[test]
-    fn quick_stop_goes_out_at_once_even_while_a_statusword_is_late() {
-        let bus = crate::can::inproc::InprocBus::new("network-quick-stop-late-tpdo");
-        let node = NodeId::new(1).unwrap();
-        let config = NetworkConfig::new(vec![node], Duration::from_millis(2));
-        let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
-        let now = Instant::now();
-        let d = &mut net.drives[0];
-        d.enable = true;
-        d.statusword = Some(0x1237); // operation enabled
-        d.fresh = true;
-        assert_eq!(net.next_command(0, now).controlword, 0x0F);
-        net.quick_stop_all();
-        // No TPDO since: the quick stop is sent anyway, and repeated.
-        assert_eq!(net.next_command(0, now).controlword, 0x02);
-        assert_eq!(net.next_command(0, now).controlword, 0x02);
-        // The drive answers quick stop active: held there.
-        net.drives[0].statusword = Some(0x1217);
-        net.drives[0].fresh = true;
-        assert_eq!(net.next_command(0, now).controlword, 0x02);
     }
 }

@@ -184,6 +184,11 @@ impl Sent {
     }
 }
 
+/// The controlwords sent to `node` over `cycles`, in order.
+pub fn controlwords(cycles: &[Sent], node: u8) -> Vec<u16> {
+    cycles.iter().map(|s| s.rpdo(node).controlword).collect()
+}
+
 pub struct Lockstep {
     pub net: DriveNetwork,
     wire: Arc<Mutex<Wire>>,
