@@ -289,16 +289,7 @@ impl TipMotion {
         for _ in 0..SCALING_ATTEMPTS {
             let s_next = (self.s + s_dot * dt).min(1.0);
             let ds = s_next - self.s;
-            let target = self.path.target_at(s_next);
-            let ik = model
-                .inverse_warm_on_path(
-                    &target,
-                    &self.joints,
-                    &self.theta[..n],
-                    ik_options,
-                    &PathOptions::default(),
-                )
-                .map_err(|source| TipMotionError::Kinematics { s: s_next, source })?;
+            let ik = self.solve_at(model, s_next, ik_options)?;
             // The joints move (to first order) along dq/ds: the fastest path speed that keeps
             // every joint within its velocity limit and its acceleration from the last cycle.
             let mut dq_ds = [0.0; MAX_JOINTS];
@@ -337,16 +328,7 @@ impl TipMotion {
         }
         // The linearisation kept moving the bound: take the last, slowest step.
         let s_next = (self.s + s_dot * dt).min(1.0);
-        let target = self.path.target_at(s_next);
-        let ik = model
-            .inverse_warm_on_path(
-                &target,
-                &self.joints,
-                &self.theta[..n],
-                ik_options,
-                &PathOptions::default(),
-            )
-            .map_err(|source| TipMotionError::Kinematics { s: s_next, source })?;
+        let ik = self.solve_at(model, s_next, ik_options)?;
         let dq_ds = self.dq_ds;
         self.accept(ik, s_next, s_dot, dq_ds, speed_scale, dt)
     }
@@ -392,6 +374,25 @@ impl TipMotion {
         })
     }
 
+    /// The loop's warm IK for path point `s`, following the branch from the current joints.
+    fn solve_at(
+        &self,
+        model: &Model,
+        s: f64,
+        ik_options: &IkOptions,
+    ) -> Result<IkResult, TipMotionError> {
+        let n = self.joints.n;
+        model
+            .inverse_warm_on_path(
+                &self.path.target_at(s),
+                &self.joints,
+                &self.theta[..n],
+                ik_options,
+                &PathOptions::default(),
+            )
+            .map_err(|source| TipMotionError::Kinematics { s, source })
+    }
+
     /// Braking is over: the tip rests at the current path point.
     fn at_rest(
         &mut self,
@@ -402,19 +403,7 @@ impl TipMotion {
         self.joint_velocity = [0.0; MAX_JOINTS];
         let ik = match self.last_ik {
             Some(ik) => ik,
-            None => {
-                let n = self.joints.n;
-                let target = self.path.target_at(self.s);
-                model
-                    .inverse_warm_on_path(
-                        &target,
-                        &self.joints,
-                        &self.theta[..n],
-                        ik_options,
-                        &PathOptions::default(),
-                    )
-                    .map_err(|source| TipMotionError::Kinematics { s: self.s, source })?
-            }
+            None => self.solve_at(model, self.s, ik_options)?,
         };
         Ok(TipStep {
             joints: self.joints,
