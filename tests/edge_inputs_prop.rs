@@ -68,28 +68,33 @@ enum Mutation {
     Extra(usize, String),
 }
 
+/// Floats at the edges of every range a config key could have.
+const EXTREME_FLOATS: [f64; 17] = [
+    0.0,
+    -0.0,
+    1e-300,
+    -1e-300,
+    1e300,
+    -1e300,
+    f64::MAX,
+    f64::MIN_POSITIVE,
+    -f64::MIN_POSITIVE,
+    f64::EPSILON,
+    f64::NAN,
+    f64::INFINITY,
+    f64::NEG_INFINITY,
+    0.5,
+    -1.0,
+    2.0,
+    1e-9,
+];
+const EXTREME_INTS: [i64; 7] = [0, -1, 1, 255, 65_536, i64::MAX, i64::MIN];
+
 fn extreme_value() -> impl Strategy<Value = toml::Value> {
     prop_oneof![
-        prop::sample::select(vec![
-            0.0,
-            -0.0,
-            1e-300,
-            -1e-300,
-            1e300,
-            -1e300,
-            f64::MAX,
-            f64::MIN_POSITIVE,
-            f64::NAN,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            0.5,
-            -1.0,
-            2.0
-        ])
-        .prop_map(toml::Value::Float),
+        prop::sample::select(EXTREME_FLOATS.to_vec()).prop_map(toml::Value::Float),
         any::<f64>().prop_map(toml::Value::Float),
-        prop::sample::select(vec![0i64, -1, 1, 255, 65_536, i64::MAX, i64::MIN])
-            .prop_map(toml::Value::Integer),
+        prop::sample::select(EXTREME_INTS.to_vec()).prop_map(toml::Value::Integer),
         any::<i64>().prop_map(toml::Value::Integer),
         "[a-z0-9:/._ -]{0,16}".prop_map(toml::Value::String),
         any::<bool>().prop_map(toml::Value::Boolean),
@@ -150,34 +155,14 @@ fn assert_finite_solution(sol: &cannula::kinematics::ForwardSolution, what: &str
 /// exhaustive where the random search only samples (it found a 2.2e-308 that solved to NaN).
 #[test]
 fn every_leaf_at_every_extreme_loads_or_names_a_key_and_solves_finite() {
-    let floats = [
-        0.0,
-        -0.0,
-        1e-300,
-        -1e-300,
-        1e300,
-        -1e300,
-        f64::MAX,
-        f64::MIN_POSITIVE,
-        -f64::MIN_POSITIVE,
-        f64::EPSILON,
-        f64::NAN,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        0.5,
-        -1.0,
-        2.0,
-        1e-9,
-    ];
-    let ints = [0i64, -1, 1, 255, 65_536, i64::MAX, i64::MIN];
     let root = toml::Value::Table(full_default());
     let mut paths = Vec::new();
     leaves(&root, Vec::new(), &mut paths);
     assert!(paths.len() > 100, "only {} leaves", paths.len());
-    let values = floats
+    let values = EXTREME_FLOATS
         .iter()
         .map(|&f| toml::Value::Float(f))
-        .chain(ints.iter().map(|&i| toml::Value::Integer(i)))
+        .chain(EXTREME_INTS.iter().map(|&i| toml::Value::Integer(i)))
         .chain([
             toml::Value::String(String::new()),
             toml::Value::Boolean(true),
