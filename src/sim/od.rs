@@ -110,11 +110,27 @@ struct Entry {
     text: Box<[u8]>,
 }
 
-/// A sorted table of entries, built once; lookups by binary search, no allocation afterwards
-/// (except when a string is rewritten, which the drive does not allow).
+/// A sorted table of entries, built once, with a hash index over it: the simulated drive reads
+/// and writes a dozen objects per motion step, and a binary search per access was most of the
+/// simulator's time (too slow for an emulated guest to keep up with the bus). No allocation
+/// after the build (except when a string is rewritten, which the drive does not allow).
 #[derive(Debug, Clone, Default)]
 pub struct ObjectDictionary {
     entries: Vec<Entry>,
+    /// Open addressing, linear probing: position in `entries`, or `EMPTY`; a power of two long,
+    /// at least twice the entries.
+    slots: Vec<u16>,
+}
+
+const EMPTY: u16 = u16::MAX;
+
+fn key(index: u16, sub: u8) -> u32 {
+    u32::from(index) << 8 | u32::from(sub)
+}
+
+/// Fibonacci hashing of the key into a table of `len` (a power of two) slots.
+fn home_slot(key: u32, len: usize) -> usize {
+    (key.wrapping_mul(0x9E37_79B1) >> (32 - len.trailing_zeros())) as usize
 }
 
 impl ObjectDictionary {
@@ -164,11 +180,48 @@ impl ObjectDictionary {
             .binary_search_by_key(&(e.index, e.sub), |x| (x.index, x.sub))
         {
             Ok(i) => self.entries[i] = e,
-            Err(i) => self.entries.insert(i, e),
+            Err(i) => {
+                self.entries.insert(i, e);
+                self.reindex();
+            }
+        }
+    }
+
+    /// Rebuild the hash index (positions shift when an entry is inserted).
+    fn reindex(&mut self) {
+        assert!(
+            self.entries.len() < usize::from(EMPTY),
+            "object dictionary too large"
+        );
+        let len = (2 * self.entries.len()).next_power_of_two().max(64);
+        self.slots.clear();
+        self.slots.resize(len, EMPTY);
+        for (pos, e) in self.entries.iter().enumerate() {
+            let mut slot = home_slot(key(e.index, e.sub), len);
+            while self.slots[slot] != EMPTY {
+                slot = (slot + 1) & (len - 1);
+            }
+            self.slots[slot] = pos as u16;
         }
     }
 
     fn find(&self, index: u16, sub: u8) -> Result<usize, OdError> {
+        let len = self.slots.len();
+        if len > 0 {
+            let mut slot = home_slot(key(index, sub), len);
+            loop {
+                let pos = self.slots[slot];
+                if pos == EMPTY {
+                    break;
+                }
+                let e = &self.entries[usize::from(pos)];
+                if e.index == index && e.sub == sub {
+                    return Ok(usize::from(pos));
+                }
+                slot = (slot + 1) & (len - 1);
+            }
+        }
+        // Not there: the sorted table tells a missing object from a missing sub-index.
         self.entries
             .binary_search_by_key(&(index, sub), |x| (x.index, x.sub))
             .map_err(|i| {
@@ -314,6 +367,46 @@ mod tests {
         );
         od.insert_str(DEVICE_NAME, 0, "long device name");
         od
+    }
+
+    #[test]
+    fn every_entry_is_found_by_its_own_key_whatever_the_insertion_order() {
+        // 600 entries (the index grows twice), inserted out of order, some replaced: each
+        // lookup returns its own value, and keys next to them are absent.
+        let mut od = ObjectDictionary::new();
+        let keys: Vec<(u16, u8)> = (0..600u32)
+            .map(|k| {
+                let k = k.wrapping_mul(7919) % 600;
+                (0x1000 + (k / 4) as u16 * 3, (k % 4) as u8 * 2)
+            })
+            .collect();
+        for &(index, sub) in &keys {
+            od.insert(index, sub, DataType::U32, Access::Rw, Mappable::No, 0);
+        }
+        for &(index, sub) in keys.iter().step_by(5) {
+            od.set(index, sub, 1).unwrap();
+        }
+        for &(index, sub) in &keys {
+            let value = i64::from(index) << 8 | i64::from(sub);
+            od.set(index, sub, value).unwrap();
+        }
+        for &(index, sub) in &keys {
+            assert_eq!(
+                od.get(index, sub),
+                Ok(i64::from(index) << 8 | i64::from(sub))
+            );
+            assert_eq!(
+                od.get(index, sub + 1),
+                Err(OdError::NoSubIndex {
+                    index,
+                    sub: sub + 1
+                })
+            );
+            assert_eq!(
+                od.get(index + 1, sub),
+                Err(OdError::NoObject { index: index + 1 })
+            );
+        }
     }
 
     #[test]
