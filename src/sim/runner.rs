@@ -1,7 +1,7 @@
 //! Runs N simulated nodes on one bus endpoint on their own thread.
 //!
-//! Every received frame goes to every node (each picks what concerns it); time advances at least
-//! every millisecond. Frames the nodes send go out on the bus in the order produced. Frames one
+//! Every received frame goes to every node (each picks what concerns it); time advances with each
+//! frame, and every millisecond when none comes. Frames the nodes send go out on the bus in the order produced. Frames one
 //! node sends are not looped back to the other nodes of the same runner (they are drives: they
 //! only listen to the master).
 
@@ -151,21 +151,28 @@ impl SimRunner {
                     for node in &mut self.nodes {
                         node.handle(&rx.frame, at, &mut out);
                     }
-                    at
+                    Some(at)
                 }
-                Ok(None) => Instant::now(),
+                Ok(None) => None,
                 Err(e) if e.is_recoverable() => {
                     tracing::warn!(error = %e, "simulator bus reported an error");
-                    Instant::now()
+                    None
                 }
                 Err(e) => return Err(bus_err(e)),
             };
             let now = Instant::now();
-            if now.duration_since(last_tick) >= TICK {
-                last_tick = now;
-                for node in &mut self.nodes {
-                    node.tick(read_up_to, &mut out);
+            match read_up_to {
+                // Handling a frame lets every node's time pass up to it, as a tick does: on a
+                // busy bus ticks would only repeat that work (a third of the simulator's time,
+                // too much for an emulated guest to keep up with the bus).
+                Some(_) => last_tick = now,
+                None if now.duration_since(last_tick) >= TICK => {
+                    last_tick = now;
+                    for node in &mut self.nodes {
+                        node.tick(now, &mut out);
+                    }
                 }
+                None => {}
             }
             for f in out.drain(..) {
                 match self.bus.send(&f) {
