@@ -2,28 +2,30 @@
 """Host-side check that the daemon quick-stopped every drive, and how fast, from the bus log.
 
 The trigger is either the first EMCY with a non-zero error code from --node (``--emcy``) or the
-last heartbeat of --node (``--heartbeat-lost``, a drive whose producer stopped). From there,
-counting SYNC periods on the bus (a period starts at a SYNC):
+last heartbeat of --node (``--heartbeat-lost``, a drive whose producer stopped).
 
-* every drive's TPDO1 statusword must leave "operation enabled" for "quick stop active"
-  (statusword & 0x6F == 0x07), or, for the drive that faulted, "fault reaction active" /
-  "fault" (& 0x4F == 0x0F / 0x08), within --within periods of the trigger (EMCY);
-* with --heartbeat-lost and --consumer-ms T, the daemon's first quick-stop command (an RPDO1
+* --heartbeat-lost with --consumer-ms T: the daemon's first quick-stop command (an RPDO1
   controlword with quick stop, & 0x86 == 0x02, or disable voltage, & 0x82 == 0) must come no
   earlier than T - one period after the last heartbeat (a lost heartbeat is not declared while
   the producer still had time) and no later than T plus --within of the periods actually run
-  on the bus (the largest SYNC period around it), and every drive must then be in quick stop
-  within --within periods of that command.
+  on the bus (the largest SYNC period around it).
+* --emcy with --mcap FILE (the daemon's recording): the daemon's own reaction, on its
+  /cannula/can topic, which holds frames in the order its loop read and sent them: from the
+  EMCY it read, its quick-stop command to every drive must go out within --within cycles (SYNCs
+  it sent). Without --mcap: the first quick-stop command within --within SYNCs of the EMCY on
+  the bus.
 
-With --emcy and --mcap FILE (the daemon's recording), the daemon's own reaction is measured on
-its /cannula/can topic, which holds frames in the order its loop read and sent them: from the
-EMCY it read, its first quick-stop command to every drive must go out within --within cycles
-(SYNCs it sent). The drives' answers on the bus must then come within --report-within SYNC
-periods (default: --within): inside the emulated guest the simulated drives answer several
-SYNCs late, which is the emulation's lag, not the daemon's, so the guest scenario gives more.
+Then, in both: the quick stop must reach every drive within --within SYNCs of the first such
+command, and every drive's TPDO1 statusword must leave "operation enabled" for "quick stop
+active" (& 0x6F == 0x07), or, for the drive that raised the EMCY, "fault reaction active" /
+"fault" (& 0x4F == 0x0F / 0x08), by its answer to the --within-th SYNC after the command. That
+is counted on the drive's own answers (each drive answers every SYNC with one TPDO1, in order),
+not on bus periods: inside the emulated guest the simulated drives, starved, answer many SYNCs
+late (27 seen), which is the emulation's lag, not the daemon's nor the drive's reaction; the
+lag is printed.
 
 Usage: quickstop.py LOG --node N (--emcy [--mcap FILE] | --heartbeat-lost --consumer-ms T
-                    --period-ms P) [--nodes 1-6] [--within 2] [--report-within K]
+                    --period-ms P) [--nodes 1-6] [--within 2]
 Exit status 0 when it holds, 1 with the problem on the last line of stderr.
 """
 
@@ -62,27 +64,76 @@ def quick_stop_command(cw: int) -> bool:
     return cw & 0x86 == 0x02 or cw & 0x82 == 0
 
 
+def answered_syncs(frames, node: int, since: int) -> list[tuple[int, int]]:
+    """(bus index, number of the SYNC it answers) for each TPDO1 of `node` from frame `since`.
+
+    A simulated drive (a real one too) answers every SYNC it reads with one TPDO1, in the
+    order the SYNCs came, but a starved one answers late: on an emulated guest's bus its answer
+    can follow several later SYNCs. Counting bus periods would charge that lag to the drive's
+    reaction; counting the drive's own answers does not. The k-th TPDO1 answers SYNC a0 + k
+    (SYNCs numbered from 0 in bus order). An answer cannot come before its SYNC, so a0 is at
+    most min(SYNCs before the k-th answer - 1 - k); the largest such a0 is taken, which is the
+    drive's least lagged moment in the window. A drive that never caught up there is judged
+    on earlier answers than it really gave: stricter, never looser."""
+    syncs_before, answers = 0, []
+    for i, (_, cob, data) in enumerate(frames):
+        if cob == SYNC:
+            syncs_before += 1
+        elif cob == 0x180 + node and i >= since and len(data) >= 2:
+            answers.append((i, syncs_before))
+    if not answers:
+        return []
+    a0 = min(before - 1 - k for k, (_, before) in enumerate(answers))
+    return [(i, a0 + k) for k, (i, _) in enumerate(answers)]
+
+
+def every_drive_commanded(frames, start: int, nodes, within: int,
+                          problems: list[str]) -> int | None:
+    """SYNCs on the bus between the first quick-stop command (frames[start]) and the one that
+    reached the last of `nodes`; None, with a problem, beyond `within`."""
+    syncs, commanded = 0, set()
+    for _, cob, data in frames[start:]:
+        if cob == SYNC:
+            syncs += 1
+            if syncs > within:
+                break
+        elif cob - 0x200 in nodes and len(data) >= 2 and quick_stop_command(
+                int.from_bytes(data[:2], "little")):
+            commanded.add(cob - 0x200)
+            if len(commanded) == len(nodes):
+                return syncs
+    problems.append(f"quick stop not commanded to drive(s) {sorted(set(nodes) - commanded)} "
+                    f"within {within} SYNCs of the first quick-stop command")
+    return None
+
+
 def every_drive_stopped(frames, start: int, nodes, faulted: int | None, within: int,
                         problems: list[str]) -> int | None:
-    """Index of the SYNC period (1-based, after frames[start]) by which every drive reported
-    quick stop; None (with a problem) when some did not within `within` periods."""
-    periods = 0
+    """The SYNC (1-based, counted from frames[start]) by whose answer every drive reported
+    quick stop, counted on each drive's own answers from the trigger on (`answered_syncs`:
+    earlier answers could hold a gap, a drive that was not operational, that would make the
+    count looser); None, with a problem, when some drive had not by its answer to the
+    `within`-th SYNC after the trigger. Prints how far each drive lagged behind the bus."""
+    first_after = sum(1 for _, cob, _ in frames[:start + 1] if cob == SYNC)
     stopped: dict[int, int] = {}
-    for _, cob, data in frames[start + 1:]:
-        if cob == SYNC:
-            periods += 1
-            if periods > within:
+    lags: dict[int, int] = {}
+    for n in nodes:
+        for i, answered in answered_syncs(frames, n, start + 1):
+            lags.setdefault(n, max(first_after - 1 - answered, 0))
+            period = answered - first_after + 1
+            if period > within:
                 break
-            continue
-        n = cob - 0x180
-        if n in nodes and n not in stopped and len(data) >= 2:
-            sw = int.from_bytes(data[:2], "little")
+            sw = int.from_bytes(frames[i][2][:2], "little")
             if quick_stopped(sw, n == faulted):
-                stopped[n] = periods
+                stopped[n] = max(period, 0)
+                break
+    if lags:
+        print("drives' answers behind the bus at the trigger, in SYNCs: "
+              + ", ".join(f"node {n}: {lags[n]}" for n in sorted(lags)))
     missing = [n for n in nodes if n not in stopped]
     if missing:
         problems.append(f"drive(s) {missing} not in quick stop within {within} SYNC periods "
-                        f"of the trigger")
+                        f"of the trigger (counted on their own answers to the SYNCs)")
         return None
     return max(stopped.values())
 
@@ -122,13 +173,19 @@ def daemon_reaction(path: str, node: int, nodes, problems: list[str]) -> int | N
     return None
 
 
+def first_command(frames, after: int, nodes) -> int | None:
+    """Bus index of the first quick-stop RPDO1 to one of `nodes` after frames[after]."""
+    return next((i for i in range(after + 1, len(frames))
+                 if frames[i][1] - 0x200 in nodes and len(frames[i][2]) >= 2
+                 and quick_stop_command(int.from_bytes(frames[i][2][:2], "little"))), None)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("log")
     p.add_argument("--node", type=int, required=True)
     p.add_argument("--nodes", type=nodes_arg, default=nodes_arg("1-6"))
     p.add_argument("--within", type=int, default=2)
-    p.add_argument("--report-within", type=int)
     p.add_argument("--mcap")
     kind = p.add_mutually_exclusive_group(required=True)
     kind.add_argument("--emcy", action="store_true")
@@ -138,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     frames = read(a.log)
     problems: list[str] = []
+    command = None
 
     if a.emcy:
         trigger = next((i for i, (_, cob, d) in enumerate(frames)
@@ -146,29 +204,30 @@ def main(argv: list[str] | None = None) -> int:
             problems.append(f"no EMCY with an error code from node {a.node} in {a.log}")
         else:
             code = int.from_bytes(frames[trigger][2][:2], "little")
-            if a.mcap:
+            command = first_command(frames, trigger, a.nodes)
+            if command is None:
+                problems.append(f"no quick-stop command after node {a.node}'s EMCY")
+            elif a.mcap:
                 reaction = daemon_reaction(a.mcap, a.node, a.nodes, problems)
                 if reaction is not None:
                     print(f"the daemon commanded quick stop to every drive {reaction} cycle(s) "
-                          f"after it read the EMCY")
+                          f"after it read the EMCY 0x{code:04X}")
                     if reaction > a.within:
                         problems.append(f"the daemon commanded quick stop {reaction} cycles "
                                         f"after reading the EMCY, more than {a.within}")
-            took = every_drive_stopped(frames, trigger, a.nodes, a.node,
-                                       a.report_within or a.within, problems)
-            if took is not None:
-                print(f"EMCY 0x{code:04X} from node {a.node}: every drive in quick stop "
-                      f"(node {a.node} in fault) {took} SYNC period(s) after it")
+            else:
+                syncs = sum(1 for _, cob, _ in frames[trigger:command] if cob == SYNC)
+                print(f"the first quick-stop command came {syncs} SYNC(s) after the EMCY "
+                      f"0x{code:04X} on the bus")
+                if syncs > a.within:
+                    problems.append(f"the first quick-stop command came {syncs} SYNCs after "
+                                    f"the EMCY, more than {a.within}")
     else:
         if a.consumer_ms is None or a.period_ms is None:
             p.error("--heartbeat-lost needs --consumer-ms and --period-ms")
         beats = [i for i, (_, cob, _) in enumerate(frames) if cob == 0x700 + a.node]
-        command = None
         if beats:
-            command = next((i for i in range(beats[-1] + 1, len(frames))
-                            if frames[i][1] - 0x200 in a.nodes and len(frames[i][2]) >= 2
-                            and quick_stop_command(int.from_bytes(frames[i][2][:2], "little"))),
-                           None)
+            command = first_command(frames, beats[-1], a.nodes)
         if not beats:
             problems.append(f"no heartbeat from node {a.node} in {a.log}")
         elif command is None:
@@ -191,9 +250,16 @@ def main(argv: list[str] | None = None) -> int:
             elif delay_ms > latest:
                 problems.append(f"heartbeat loss detected {delay_ms:.1f} ms after the last "
                                 f"heartbeat, later than {latest:.1f} ms")
-            took = every_drive_stopped(frames, command, a.nodes, None, a.within, problems)
-            if took is not None:
-                print(f"every drive in quick stop {took} SYNC period(s) after the command")
+
+    if command is not None:
+        commanded = every_drive_commanded(frames, command, a.nodes, a.within, problems)
+        if commanded is not None:
+            print(f"quick stop commanded to every drive {commanded} SYNC(s) after the first "
+                  f"such command")
+        took = every_drive_stopped(frames, command, a.nodes, a.node if a.emcy else None,
+                                   a.within, problems)
+        if took is not None:
+            print(f"every drive in quick stop by its answer to SYNC {took} after the command")
 
     for problem in problems:
         print(f"quickstop check failed: {problem}", file=sys.stderr)

@@ -84,6 +84,55 @@ class QuickStopCheck(unittest.TestCase):
         self.assertEqual(status, 1)
         self.assertIn("drive(s) [5] not in quick stop within 2", err)
 
+    def lagging_heartbeat_bus(self, lag, reacts_on_answer=1, skip_node=None):
+        """Node 5's heartbeat stops; the daemon commands quick stop at the consumer time (to
+        every node but `skip_node`); the drives answer each SYNC `lag` SYNCs late, reporting
+        quick stop from their answer to the `reacts_on_answer`-th SYNC after the command."""
+        bus = Bus()
+        answers = []  # statusword of each SYNC's answer, in SYNC order
+        command_sync, last_beat = None, None
+        for c in range(150):
+            extra = ["705#05"] if c % 10 == 0 and c <= 50 else []
+            stopping = last_beat is not None and c > 50 and bus.t - last_beat >= 0.305
+            if stopping and command_sync is None:
+                command_sync = c
+            for n in NODES:
+                cw = "0200" if stopping and n != skip_node else "0F00"
+                bus.frame(f"{0x200 + n:03X}#{cw}00000000")
+            bus.frame("080#")
+            stopped = command_sync is not None and c - command_sync + 1 >= reacts_on_answer
+            answers.append(QSA if stopped else OE)
+            if c >= lag:
+                for n in NODES:
+                    bus.frame(f"{0x180 + n:03X}#{answers[c - lag]}00000000")
+            for text in extra:
+                bus.frame(text)
+                last_beat = bus.t
+            bus.t += 0.01
+        for sw in answers[len(answers) - lag:]:  # the drives catch up once the bus is quiet
+            for n in NODES:
+                bus.frame(f"{0x180 + n:03X}#{sw}00000000")
+        return bus.write(self)
+
+    def test_drives_answering_late_are_judged_on_their_own_answers(self):
+        for lag in (0, 1, 5, 27):
+            path = self.lagging_heartbeat_bus(lag)
+            status, err = run(quickstop.main, *self.heartbeat_args(path))
+            self.assertEqual(status, 0, f"lag {lag}: {err}")
+
+    def test_a_late_reaction_is_caught_whatever_the_lag(self):
+        for lag in (0, 5, 27):
+            path = self.lagging_heartbeat_bus(lag, reacts_on_answer=3)
+            status, err = run(quickstop.main, *self.heartbeat_args(path))
+            self.assertEqual(status, 1, f"lag {lag}")
+            self.assertIn("not in quick stop within 2 SYNC periods", err)
+
+    def test_a_drive_never_commanded_is_named(self):
+        path = self.lagging_heartbeat_bus(3, skip_node=4)
+        status, err = run(quickstop.main, *self.heartbeat_args(path))
+        self.assertEqual(status, 1)
+        self.assertIn("quick stop not commanded to drive(s) [4]", err)
+
     def test_no_emcy_is_caught(self):
         bus = Bus()
         for _ in range(5):
