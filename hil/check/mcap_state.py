@@ -14,10 +14,13 @@ still requiring every executed cycle's state, in order: each state says how many
 loop skipped before it (`missed_cycles`), and a jump that is not exactly that is a lost record.
 Recordings without the field accept any forward jump. With --since-first-state, only SYNCs at
 or after the first state message's log time count (the daemon's bring-up sends SYNCs before its
-loop starts; the guest's candump and the daemon share one clock).
+loop starts; the guest's candump and the daemon share one clock); with --until-last-state, only
+SYNCs up to the last one's (its shutdown disables the drives over SYNC cycles of its own, more
+of them when the drives answer late).
 
 Usage: mcap_state.py FILE [--topic T] [--partial] [--skipped-cycles-ok]
-                        [--cycles N | --syncs LOG [--since-first-state] [--tolerance K]]
+                        [--cycles N | --syncs LOG [--since-first-state] [--until-last-state]
+                         [--tolerance K]]
 Exit status 0 when the file passes, 1 with the first problem on the last line of stderr.
 """
 
@@ -39,12 +42,15 @@ except ImportError:  # pragma: no cover - reported to the caller
 SYNC_LINE = re.compile(r"^\((\d+)\.(\d{6})\) \S+ 080#(?:[0-9A-F]{2})?(?: [RT])?$")
 
 
-def count_syncs(path: str, since_ns: int | None = None) -> int:
+def count_syncs(path: str, since_ns: int | None = None, until_ns: int | None = None) -> int:
     count = 0
     with open(path, encoding="ascii", errors="replace") as f:
         for line in f:
             m = SYNC_LINE.match(line.rstrip("\n"))
-            if m and (since_ns is None or int(m[1]) * 10**9 + int(m[2]) * 1000 >= since_ns):
+            if not m:
+                continue
+            t = int(m[1]) * 10**9 + int(m[2]) * 1000
+            if (since_ns is None or t >= since_ns) and (until_ns is None or t <= until_ns):
                 count += 1
     return count
 
@@ -122,7 +128,7 @@ def read_state(
                         else:
                             problems.append(f"{topic}: cycle {cycle} after {last_cycle}")
                     last_cycle = cycle
-    result = {"messages": count, "first_log_time": first_time}
+    result = {"messages": count, "first_log_time": first_time, "last_log_time": last_time}
     if skips_ok:
         result["skipped_cycles"] = skipped
     if partial:
@@ -141,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tolerance", type=int, default=2, help="allowed difference to --syncs")
     parser.add_argument("--since-first-state", action="store_true",
                         help="count only SYNCs from the first state message's log time on")
+    parser.add_argument("--until-last-state", action="store_true",
+                        help="count only SYNCs up to the last state message's log time")
     parser.add_argument("--skipped-cycles-ok", action="store_true",
                         help="accept cycle numbers that jump forward (missed periods)")
     args = parser.parse_args(argv)
@@ -163,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         problems.append(f"{count} {args.topic} messages for {args.cycles} cycles")
     if args.syncs:
         since = summary.get("first_log_time") if args.since_first_state else None
-        syncs = count_syncs(args.syncs, since)
+        until = summary.get("last_log_time") if args.until_last_state else None
+        syncs = count_syncs(args.syncs, since, until)
         summary["syncs"] = syncs
         if abs(count - syncs) > args.tolerance:
             problems.append(
@@ -171,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"(tolerance {args.tolerance})"
             )
     summary.pop("first_log_time", None)
+    summary.pop("last_log_time", None)
     summary["problems"] = len(problems)
     print(" ".join(f"{k}={v}" for k, v in summary.items()))
     for p in problems[:50]:

@@ -246,6 +246,19 @@ class McapStateCheck(unittest.TestCase):
         self.assertEqual(self.check(path, "--syncs", f.name, "--since-first-state",
                                     "--tolerance", "0")[0], 0)
 
+    def test_syncs_after_the_last_state_are_left_out_when_asked(self):
+        # States at 1.000-1.009 s; 10 SYNCs among them, then 6 shutdown SYNCs after the last.
+        path = self.write(range(10))
+        lines = [f"(1.{1000 * i:06d}) vcan0 080#" for i in range(10)]
+        lines += [f"(2.{i:06d}) vcan0 080#" for i in range(6)]
+        with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
+            f.write("\n".join(lines) + "\n")
+        self.addCleanup(os.unlink, f.name)
+        self.assertIn("10 /cannula/state messages but 16 SYNCs",
+                      self.check(path, "--syncs", f.name, "--since-first-state")[1])
+        self.assertEqual(self.check(path, "--syncs", f.name, "--since-first-state",
+                                    "--until-last-state", "--tolerance", "0")[0], 0)
+
     def test_log_time_going_back_is_caught(self):
         path = self.write(range(10), time=lambda i: 1_000_000 + 1000 * i - 5000 * (i == 7))
         self.assertIn("log_time 1002000 before 1006000", self.check(path)[1])

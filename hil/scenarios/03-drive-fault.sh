@@ -30,7 +30,7 @@ target=$HIL_TARGET
 
 hil_step "slow move-tip to $target, drive fault mid-move"
 # shellcheck disable=SC2086
-out=$(hil_ctl move-tip $target --speed 0.5 2>&1) || hil_fail "cannula ctl move-tip: $out"
+out=$(hil_ctl move-tip $target --speed 0.2 2>&1) || hil_fail "cannula ctl move-tip: $out"
 hil_wait_status 30 '.result.motion != null and (.result.joints.beta_mm[2] != -125)'
 motion=$(hil_jq .result.motion)
 echo "moving: $motion"

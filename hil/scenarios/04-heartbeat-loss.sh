@@ -28,7 +28,7 @@ target=$HIL_TARGET
 
 hil_step "slow move-tip to $target, heartbeat of node $LOST_NODE stops mid-move"
 # shellcheck disable=SC2086
-out=$(hil_ctl move-tip $target --speed 0.5 2>&1) || hil_fail "cannula ctl move-tip: $out"
+out=$(hil_ctl move-tip $target --speed 0.2 2>&1) || hil_fail "cannula ctl move-tip: $out"
 hil_wait_status 30 '.result.motion != null'
 hil_sim_signal sim USR1
 hil_wait_status 30 '.result.mode == "fault"'

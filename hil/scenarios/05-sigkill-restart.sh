@@ -23,7 +23,7 @@ hil_enable_and_home
 hil_tip_offset -3 0 2
 target=$HIL_TARGET
 # shellcheck disable=SC2086
-out=$(hil_ctl move-tip $target --speed 0.5 2>&1) || hil_fail "cannula ctl move-tip: $out"
+out=$(hil_ctl move-tip $target --speed 0.2 2>&1) || hil_fail "cannula ctl move-tip: $out"
 hil_wait_status 30 '.result.motion != null'
 sleep 1
 

@@ -12,7 +12,7 @@ dir=$1
 recordings=("$dir"/rec/*.mcap)
 [[ -e ${recordings[0]} ]] || { echo "no closed recording in rec/"; exit 1; }
 "$HIL_PYTHON" "$HIL_CHECK/mcap_state.py" "${recordings[0]}" --skipped-cycles-ok \
-    --syncs "$dir/candump.log" --since-first-state
+    --syncs "$dir/candump.log" --since-first-state --until-last-state
 "$HIL_PYTHON" "$HIL_CHECK/mcap_events.py" "${recordings[0]}" "motion 2 \(move_tip\) ended: Completed"
 if "$HIL_PYTHON" "$HIL_CHECK/mcap_events.py" "${recordings[0]}" "fault" >/dev/null 2>&1; then
     echo "the recording has a fault event"; exit 1
