@@ -172,7 +172,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.syncs:
         since = summary.get("first_log_time") if args.since_first_state else None
         until = summary.get("last_log_time") if args.until_last_state else None
-        syncs = count_syncs(args.syncs, since, until)
+        try:
+            syncs = count_syncs(args.syncs, since, until)
+        except OSError as e:
+            problems.append(f"cannot read {args.syncs}: {e.strerror}")
+            syncs = count
         summary["syncs"] = syncs
         if abs(count - syncs) > args.tolerance:
             problems.append(
