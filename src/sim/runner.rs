@@ -145,15 +145,8 @@ impl SimRunner {
             // and fault on a master that never went silent (seen in the HIL guest: EMCY 0x8130
             // with no gap over 170 ms on the bus). One frame per turn, so what it answers goes
             // out at once, however long the backlog.
-            let read_up_to = match self.bus.recv_timeout(wait) {
-                Ok(Some(rx)) => {
-                    let at = arrival(rx.timestamp, Instant::now(), Timestamp::now());
-                    for node in &mut self.nodes {
-                        node.handle(&rx.frame, at, &mut out);
-                    }
-                    Some(at)
-                }
-                Ok(None) => None,
+            let received = match self.bus.recv_timeout(wait) {
+                Ok(r) => r,
                 Err(e) if e.is_recoverable() => {
                     tracing::warn!(error = %e, "simulator bus reported an error");
                     None
@@ -161,11 +154,33 @@ impl SimRunner {
                 Err(e) => return Err(bus_err(e)),
             };
             let now = Instant::now();
-            match read_up_to {
-                // Handling a frame lets every node's time pass up to it, as a tick does: on a
-                // busy bus ticks would only repeat that work (a third of the simulator's time,
-                // too much for an emulated guest to keep up with the bus).
-                Some(_) => last_tick = now,
+            // The nodes' time may pass to `now` only if nothing stamped before it waits: this
+            // thread can be descheduled between the receive timing out and reading the clock
+            // (for seconds on an emulated guest), and a tick then would judge the heartbeat
+            // consumers with the heartbeats of that gap still queued (EMCY 0x8130 with the
+            // master's heartbeat regular on the bus, seen in the HIL guest). So look once more.
+            let received = match received {
+                None if now.duration_since(last_tick) >= TICK => match self.bus.try_recv() {
+                    Ok(r) => r,
+                    Err(e) if e.is_recoverable() => {
+                        tracing::warn!(error = %e, "simulator bus reported an error");
+                        None
+                    }
+                    Err(e) => return Err(bus_err(e)),
+                },
+                r => r,
+            };
+            match received {
+                Some(rx) => {
+                    let at = arrival(rx.timestamp, Instant::now(), Timestamp::now());
+                    for node in &mut self.nodes {
+                        node.handle(&rx.frame, at, &mut out);
+                    }
+                    // Handling a frame lets every node's time pass up to it, as a tick does:
+                    // on a busy bus ticks would only repeat that work (a third of the
+                    // simulator's time, too much for an emulated guest to keep up).
+                    last_tick = now;
+                }
                 None if now.duration_since(last_tick) >= TICK => {
                     last_tick = now;
                     for node in &mut self.nodes {
@@ -277,6 +292,8 @@ impl Drop for SimHandle {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::can::{Frame, Received};
+    use std::time::SystemTime;
 
     #[test]
     fn a_frame_counts_at_the_time_it_arrived_when_its_stamp_is_on_this_clock() {
@@ -299,6 +316,120 @@ mod tests {
             0,
         ] {
             assert_eq!(arrival(Timestamp::from_nanos(stamp), now, wall), now);
+        }
+    }
+
+    /// A bus on which the master's heartbeat is regular: a heartbeat is due every 10 ms of
+    /// wall time and queued with its due time as its stamp. Once, when a receive times out,
+    /// the thread is held 200 ms before it returns (a deschedule), so the heartbeats of that
+    /// gap are queued, stamped, and unread when the runner next reads its clock. Beats stop
+    /// after `beats_for`.
+    struct StallingBus {
+        start: SystemTime,
+        next_beat: Duration,
+        beats_for: Duration,
+        stalled: bool,
+        inbox: std::collections::VecDeque<Received>,
+        sent: Arc<Mutex<Vec<(SystemTime, Frame)>>>,
+    }
+
+    const BEAT: Duration = Duration::from_millis(10);
+
+    impl StallingBus {
+        fn queue_due(&mut self) {
+            let elapsed = self.start.elapsed().unwrap_or_default();
+            while self.next_beat <= elapsed.min(self.beats_for) {
+                let stamp = Timestamp::from_system_time(self.start + self.next_beat);
+                let frame = Frame::new(0x77F, &[0x05]).unwrap();
+                self.inbox.push_back(Received {
+                    frame,
+                    timestamp: stamp,
+                });
+                self.next_beat += BEAT;
+            }
+        }
+    }
+
+    impl Bus for StallingBus {
+        fn send(&mut self, frame: &Frame) -> Result<(), CanError> {
+            self.sent.lock().unwrap().push((SystemTime::now(), *frame));
+            Ok(())
+        }
+        fn try_recv(&mut self) -> Result<Option<Received>, CanError> {
+            self.queue_due();
+            Ok(self.inbox.pop_front())
+        }
+        fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<Received>, CanError> {
+            let deadline = Instant::now() + timeout;
+            loop {
+                if let Some(r) = self.try_recv()? {
+                    return Ok(Some(r));
+                }
+                if Instant::now() >= deadline {
+                    let elapsed = self.start.elapsed().unwrap_or_default();
+                    if !self.stalled && elapsed > Duration::from_millis(100) {
+                        self.stalled = true;
+                        std::thread::sleep(Duration::from_millis(200));
+                    }
+                    return Ok(None);
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+        fn name(&self) -> &str {
+            "stalling"
+        }
+    }
+
+    #[test]
+    fn a_stall_with_the_masters_heartbeats_queued_is_not_a_lost_master() {
+        use crate::sim::config::default_axes;
+        use crate::sim::NodeConfig;
+        let sent = Arc::new(Mutex::new(Vec::new()));
+        let start = SystemTime::now();
+        let beats_for = Duration::from_millis(450);
+        let mut bus = StallingBus {
+            start,
+            next_beat: Duration::ZERO,
+            beats_for,
+            stalled: false,
+            inbox: Default::default(),
+            sent: sent.clone(),
+        };
+        // Every drive watches the master (0x7F) with 50 ms: 0x1016:1 by SDO, first thing.
+        for axis in default_axes() {
+            let request = [0x23, 0x16, 0x10, 0x01, 50, 0, 0x7F, 0];
+            bus.inbox.push_back(Received {
+                frame: Frame::new(0x600 + u16::from(axis.node_id), &request).unwrap(),
+                timestamp: Timestamp::now(),
+            });
+        }
+        let configs = default_axes().into_iter().map(NodeConfig::new).collect();
+        let sim = SimRunner::new(Box::new(bus), configs)
+            .unwrap()
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(700));
+        sim.stop().unwrap();
+
+        let sent = sent.lock().unwrap();
+        let answered = sent.iter().filter(|(_, f)| f.id() & 0x780 == 0x580).count();
+        assert_eq!(answered, 6, "every drive answered the consumer write");
+        let lost: Vec<(Duration, u16)> = sent
+            .iter()
+            .filter(|(_, f)| {
+                f.id() & 0x780 == 0x080 && f.data().len() == 8 && f.data()[..2] == [0x30, 0x81]
+            })
+            .map(|(t, f)| (t.duration_since(start).unwrap_or_default(), f.id()))
+            .collect();
+        // The heartbeat stops at 450 ms: then, and only then, every drive reports it lost.
+        assert_eq!(lost.len(), 6, "one EMCY 0x8130 per drive: {lost:?}");
+        for (at, id) in &lost {
+            assert!(
+                *at >= beats_for + Duration::from_millis(50),
+                "drive 0x{:X} reported the master lost at {at:?}, with its heartbeat regular",
+                id - 0x80
+            );
         }
     }
 }
