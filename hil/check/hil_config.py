@@ -3,7 +3,7 @@
 
 hil/cannula-vcan.toml is config/default.toml with the bus, the loop rate and the guest paths
 changed. A copy drifts: this compares the robot itself (tubes, model, axes, and every [control]
-key but rate_hz, max_stall_ms and max_consecutive_overruns) with the project's configuration and names the first key that differs.
+key but rate_hz, max_stall_ms, max_consecutive_overruns and settle_timeout_ms) with the project's configuration and names the first key that differs.
 
 Usage: hil_config.py HIL_TOML PROJECT_TOML   (exit 0 when they agree, 1 naming the difference)
 """
@@ -14,9 +14,9 @@ import sys
 import tomllib
 
 # [control] keys the guest may set on its own (the emulated guest cannot keep the bench rate,
-# its scheduler stalls the loop for hundreds of ms now and then, and under a loaded host it
-# misses deadlines in longer runs than the bench allows).
-CONTROL_OWN = {"rate_hz", "max_stall_ms", "max_consecutive_overruns"}
+# its scheduler stalls the loop for hundreds of ms now and then, under a loaded host it misses
+# deadlines in longer runs than the bench allows, and its starved simulator arrives later).
+CONTROL_OWN = {"rate_hz", "max_stall_ms", "max_consecutive_overruns", "settle_timeout_ms"}
 
 
 def main() -> int:

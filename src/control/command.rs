@@ -180,9 +180,25 @@ pub enum EndReason {
     Fault(FaultCause),
     Operator,
     Deadman,
-    /// The path ended but the measured tip stayed this far from the target.
+    /// The path ended, and the settle time (`control.settle_timeout_ms`) later the
+    /// measurement was still this far from the target.
     NotSettled {
-        error_mm: f64,
+        off: SettleMiss,
+        after_ms: u64,
+    },
+}
+
+/// What had not arrived when the settle time ran out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SettleMiss {
+    /// The measured tip's distance from the target (a tip motion).
+    TipMm(f64),
+    /// The joint (loop order: extensions, then rotations) furthest from its target, and by how
+    /// much: mm for an extension, rad for a rotation (a joint motion).
+    Joint {
+        joint: usize,
+        tubes: usize,
+        error: f64,
     },
 }
 
@@ -192,10 +208,31 @@ impl std::fmt::Display for EndReason {
             EndReason::Fault(cause) => write!(f, "fault: {cause}"),
             EndReason::Operator => write!(f, "stopped by the operator"),
             EndReason::Deadman => write!(f, "jog not renewed in time (deadman)"),
-            EndReason::NotSettled { error_mm } => write!(
-                f,
-                "the measured tip settled {error_mm:.3} mm from the target"
-            ),
+            EndReason::NotSettled { off, after_ms } => {
+                match off {
+                    SettleMiss::TipMm(mm) => write!(f, "the measured tip was {mm:.3} mm")?,
+                    SettleMiss::Joint {
+                        joint,
+                        tubes,
+                        error,
+                    } if joint < tubes => {
+                        write!(f, "tube {}'s extension was {error:.3} mm", joint + 1)?
+                    }
+                    SettleMiss::Joint {
+                        joint,
+                        tubes,
+                        error,
+                    } => write!(
+                        f,
+                        "tube {}'s rotation was {error:.4} rad",
+                        joint - tubes + 1
+                    )?,
+                }
+                write!(
+                    f,
+                    " from the target {after_ms} ms after the path ended (control.settle_timeout_ms)"
+                )
+            }
         }
     }
 }
@@ -227,4 +264,44 @@ pub struct LoopStatus {
     pub drive_count: usize,
     pub drives: [DriveView; MAX_DRIVES],
     pub overruns: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_motion_that_did_not_settle_says_what_was_off_in_its_unit_and_after_how_long() {
+        let tip = EndReason::NotSettled {
+            off: SettleMiss::TipMm(1.3784),
+            after_ms: 1000,
+        };
+        assert_eq!(
+            tip.to_string(),
+            "the measured tip was 1.378 mm from the target 1000 ms after the path ended \
+             (control.settle_timeout_ms)"
+        );
+        let extension = EndReason::NotSettled {
+            off: SettleMiss::Joint {
+                joint: 2,
+                tubes: 3,
+                error: 0.25,
+            },
+            after_ms: 5000,
+        };
+        assert!(extension
+            .to_string()
+            .starts_with("tube 3's extension was 0.250 mm from the target 5000 ms"));
+        let rotation = EndReason::NotSettled {
+            off: SettleMiss::Joint {
+                joint: 4,
+                tubes: 3,
+                error: 0.0125,
+            },
+            after_ms: 1000,
+        };
+        assert!(rotation
+            .to_string()
+            .starts_with("tube 2's rotation was 0.0125 rad from the target"));
+    }
 }

@@ -17,7 +17,7 @@ use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
 use super::command::{
     DriveView, EndReason, Envelope, FaultCause, JogVelocity, LoopAck, LoopCommand, LoopRefusal,
-    LoopStatus, MotionEnd, MAX_DRIVES,
+    LoopStatus, MotionEnd, SettleMiss, MAX_DRIVES,
 };
 use super::config::ControlConfig;
 use super::fault_rules::{self, DriveCondition, Observation, PowerState};
@@ -874,7 +874,10 @@ impl ControlCycle {
                     } else if now_ns > deadline {
                         finished = Some((
                             MotionOutcome::Stopped,
-                            Some(EndReason::NotSettled { error_mm }),
+                            Some(EndReason::NotSettled {
+                                off: SettleMiss::TipMm(error_mm),
+                                after_ms: self.control.settle_timeout_ms,
+                            }),
                         ));
                     }
                 } else {
@@ -925,12 +928,19 @@ impl ControlCycle {
                     if arrived {
                         finished = Some((MotionOutcome::Completed, None));
                     } else if now_ns > deadline {
-                        let error = (0..2 * self.n)
-                            .map(|j| (self.measured.joint(j) - target.joint(j)).abs())
-                            .fold(0.0, f64::max);
+                        let (joint, error) = (0..2 * self.n)
+                            .map(|j| (j, (self.measured.joint(j) - target.joint(j)).abs()))
+                            .fold((0, 0.0), |worst, j| if j.1 > worst.1 { j } else { worst });
                         finished = Some((
                             MotionOutcome::Stopped,
-                            Some(EndReason::NotSettled { error_mm: error }),
+                            Some(EndReason::NotSettled {
+                                off: SettleMiss::Joint {
+                                    joint,
+                                    tubes: self.n,
+                                    error,
+                                },
+                                after_ms: self.control.settle_timeout_ms,
+                            }),
                         ));
                     }
                 }
