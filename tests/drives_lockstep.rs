@@ -3,8 +3,11 @@
 //!
 //! The four late-TPDO fixes in the history are two pairs, each pair made on its own branch for
 //! one bug: 895bca5 and 57967ad (the quick stop waited for a TPDO), df5f62e and 66c92ce
-//! (re-arming a late drive sent it 0x00). Either fix of a pair alone passes both tests of its
-//! bug; with both reverted they fail (checked by hand).
+//! (re-arming a late drive sent it 0x00). One fix of each pair is kept, the same mechanism for
+//! both: a new intent (`quick_stop_all`, `reset_fault`) marks the drive fresh, so its state
+//! driver is stepped on the latest statusword at the next transmit (895bca5, 66c92ce). Without
+//! the mark in `quick_stop_all` the two quick-stop tests fail; without it in `reset_fault` the
+//! two re-enable tests fail (checked by hand).
 
 mod lockstep;
 

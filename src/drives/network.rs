@@ -27,9 +27,7 @@ use crate::canopen::pdo::{csp_rpdo1, csp_tpdo1, CspCommand, CspFeedback};
 use crate::canopen::sdo::{SdoClient, SdoError, SdoOutcome, SdoWrite};
 use crate::canopen::sync::SyncProducer;
 use crate::canopen::{cob, NodeId};
-use crate::cia402::{
-    Cia402Error, Command, DriveStep, ModeOfOperation, State, StateDriver, Statusword,
-};
+use crate::cia402::{Cia402Error, DriveStep, ModeOfOperation, State, StateDriver, Statusword};
 
 /// How many events one exchange can report; more are counted in
 /// [`DriveNetwork::events_dropped`].
@@ -97,8 +95,6 @@ struct Drive {
     statusword: Option<u16>,
     /// A statusword arrived that the state driver has not seen yet.
     fresh: bool,
-    /// The controlword in the last RPDO1, repeated until a fresh statusword arrives.
-    sent_controlword: u16,
     actual: i32,
     target: i32,
     last_feedback: Option<Instant>,
@@ -204,7 +200,6 @@ impl DriveNetwork {
                 booted: false,
                 statusword: None,
                 fresh: false,
-                sent_controlword: 0,
                 actual: 0,
                 target: 0,
                 last_feedback: None,
@@ -576,23 +571,14 @@ impl DriveNetwork {
                     0
                 }
             },
-            // A quick stop goes out in the cycle it is decided, not after the drive's next answer:
-            // when a TPDO is late (a busy bus, a slow drive) the tubes must not keep following.
-            (true, _)
-                if d.driver.target() == State::QuickStopActive
-                    && d.state() == Some(State::OperationEnabled) =>
-            {
-                Command::QuickStop.bits()
-            }
-            // Not the state driver's own last command: `reset_fault` replaces the driver, and a
-            // new one has sent nothing (0 = disable voltage), which would drop an enabled drive
-            // whose answer is a cycle late.
-            (true, _) => d.sent_controlword,
+            // No statusword since the last step: repeat the state driver's command. A new
+            // intent (`quick_stop_all`, `reset_fault`) marks the drive fresh, so it is stepped on
+            // the latest statusword at the next transmit and never waits for a late TPDO.
+            (true, _) => d.driver.last_controlword().0,
             // Disable voltage: the safe command for a drive the master does not enable.
             (false, _) => 0,
         };
         let d = &mut self.drives[slot];
-        d.sent_controlword = controlword;
         if d.state() != Some(State::OperationEnabled) {
             d.target = d.actual;
         }
