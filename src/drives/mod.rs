@@ -5,18 +5,24 @@
 //!
 //! - [`config`]: [`NetworkConfig`], the timings and limits of one network, and [`BusConfig`],
 //!   the `[bus]` section that sets them.
-//! - [`network`]: [`DriveNetwork`], owning the bus and every node's protocol state.
+//! - [`cyclic`]: [`CyclicMaster`], the per-cycle master, sans-IO: every drive's cyclic state
+//!   (statusword, positions, targets, controlword decisions), heartbeats, EMCY, events; frames in
+//!   by `on_frame`, this cycle's RPDOs and SYNC out by `transmit(now, &mut out)`.
+//! - [`network`]: [`DriveNetwork`], the shell: owns the bus and the SDO clients, runs the
+//!   blocking bring-up and shutdown, and the cycle through the cyclic master.
 //! - [`event`]: [`DriveEvent`], what the exchange noticed (EMCY, fault, heartbeat loss, ...).
 //!
 //! [`Bus`]: crate::can::Bus
 
 pub mod config;
+pub mod cyclic;
 pub mod event;
 pub mod network;
 
 pub use config::{BusConfig, MasterHeartbeat, NetworkConfig};
+pub use cyclic::{CyclicMaster, DriveStatus, Phase, Routed};
 pub use event::DriveEvent;
-pub use network::{DriveNetwork, DriveStatus, Phase};
+pub use network::DriveNetwork;
 
 use std::time::Duration;
 

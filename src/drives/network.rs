@@ -1,126 +1,55 @@
 //! [`DriveNetwork`]: the CANopen master of one bus of CiA 402 drives in cyclic synchronous
-//! position mode.
+//! position mode: the shell around the sans-IO [`CyclicMaster`], owning the bus and the SDO
+//! clients.
 //!
 //! Bring-up ([`DriveNetwork::bring_up`], blocking, before the control loop starts):
 //! NMT reset -> every boot-up (timeout names the missing nodes) -> SDO configuration in
 //! pre-operational (0x1017, 0x1016, RPDO1/TPDO1 CSP mapping, 0x6060 = 8, 0x60C2 = cycle; 0x6061
 //! read back) -> NMT start -> shutdown, switch on, enable through the cyclic exchange, each
-//! transition supervised by [`StateDriver`] (its error names the node and the stuck state).
+//! transition supervised by the cyclic master's state drivers (an error names the node and the
+//! stuck state).
 //!
-//! The cycle ([`DriveNetwork::exchange`], every control period, no allocation): drain received
-//! frames into per-drive state (TPDO1, EMCY, heartbeats, SDO responses), check heartbeat and
-//! SDO timeouts, then send one RPDO1 per drive and SYNC. Faults come back as [`DriveEvent`]s; a
-//! faulted drive is held disabled until [`DriveNetwork::reset_fault`].
+//! The cycle ([`DriveNetwork::receive`] and [`DriveNetwork::transmit`], or both at once with
+//! [`DriveNetwork::exchange`], every control period, no allocation): drain received frames into
+//! the cyclic master, let it check heartbeat timeouts (and check SDO timeouts here), then send
+//! what it produces: the master heartbeat when due, one RPDO1 per drive and SYNC. Faults come
+//! back as [`DriveEvent`]s; a faulted drive is held disabled until
+//! [`DriveNetwork::reset_fault`]. The per-cycle methods delegate to the cyclic master
+//! ([`DriveNetwork::cyclic`], [`DriveNetwork::into_cyclic`] to run it without a bus).
 
 use std::time::{Duration, Instant};
 
-use super::{DriveEvent, DrivesError, NetworkConfig};
+use super::cyclic::{CyclicMaster, Routed};
+use super::{DriveEvent, DriveStatus, DrivesError, NetworkConfig, Phase};
 use crate::can::{Bus, Frame};
-use crate::canopen::busload::BusConfig;
-use crate::canopen::emcy::Emcy;
-use crate::canopen::nmt::{
-    consumer_heartbeat_entry, HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer, NmtCommand,
-    NmtRequest, NmtState,
-};
+use crate::canopen::nmt::{consumer_heartbeat_entry, NmtCommand, NmtRequest};
 use crate::canopen::objects;
-use crate::canopen::pdo::{csp_rpdo1, csp_tpdo1, CspCommand, CspFeedback};
+use crate::canopen::pdo::{csp_rpdo1, csp_tpdo1};
 use crate::canopen::sdo::{SdoClient, SdoError, SdoOutcome, SdoWrite};
-use crate::canopen::sync::SyncProducer;
 use crate::canopen::{cob, NodeId};
-use crate::cia402::{Cia402Error, DriveStep, ModeOfOperation, State, StateDriver, Statusword};
+use crate::cia402::{Cia402Error, ModeOfOperation};
 
-/// How many events one exchange can report; more are counted in
-/// [`DriveNetwork::events_dropped`].
-pub const EVENT_CAPACITY: usize = 256;
+pub use super::cyclic::EVENT_CAPACITY;
+
 /// Most frames one exchange drains, so a babbling node cannot stall the loop.
 const MAX_FRAMES_PER_EXCHANGE: usize = 4096;
 
-/// Where the network is in its life.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Phase {
-    /// Nothing done yet (or a reset is in progress).
-    Unconfigured,
-    /// Every node booted; SDO configuration happens here.
-    PreOperational,
-    /// NMT start sent: PDOs flow.
-    Operational,
-    /// Bring-up completed: every drive was enabled.
-    Running,
-}
-
-/// The master's view of one drive, as the control loop reads it.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct DriveStatus {
-    pub node: u8,
-    /// Last statusword (TPDO1 or SDO during bring-up).
-    pub statusword: Option<u16>,
-    /// Its CiA 402 state.
-    pub state: Option<State>,
-    /// Last actual position (0x6064), counts.
-    pub actual_position: i32,
-    /// Target position sent in the last RPDO, counts.
-    pub target_position: i32,
-    /// When the last TPDO1 arrived.
-    pub last_feedback: Option<Instant>,
-    /// Statusword bit 13 (following error) in the last TPDO1.
-    pub following_error: bool,
-    /// Last emergency message.
-    pub last_emcy: Option<Emcy>,
-    /// NMT state from the heartbeat.
-    pub nmt: Option<NmtState>,
-    /// Whether its heartbeat is currently lost.
-    pub heartbeat_lost: bool,
-    /// Whether the master is driving it toward operation enabled (false after a fault).
-    pub enable_requested: bool,
-}
-
-impl DriveStatus {
-    /// How old the last TPDO1 is at `now` (`None` before the first one): a drive whose feedback
-    /// is more than a cycle or two old is not answering its SYNCs.
-    pub fn feedback_age(&self, now: Instant) -> Option<Duration> {
-        self.last_feedback
-            .map(|at| now.saturating_duration_since(at))
-    }
-}
-
-struct Drive {
-    node: NodeId,
-    sdo: SdoClient,
-    /// Result of the last finished SDO transfer, for the blocking helpers.
-    sdo_done: Option<Result<(), SdoError>>,
-    driver: StateDriver,
-    driver_error: Option<Cia402Error>,
-    enable: bool,
-    booted: bool,
-    statusword: Option<u16>,
-    /// A statusword arrived that the state driver has not seen yet.
-    fresh: bool,
-    actual: i32,
-    target: i32,
-    last_feedback: Option<Instant>,
-    following_error: bool,
-    last_emcy: Option<Emcy>,
-}
-
-impl Drive {
-    fn state(&self) -> Option<State> {
-        self.statusword.and_then(State::from_statusword)
-    }
+/// The SDO client of one drive, for the blocking helpers.
+struct SdoLink {
+    client: SdoClient,
+    /// Result of the last finished SDO transfer.
+    done: Option<Result<(), SdoError>>,
 }
 
 /// The master of one CAN bus of CiA 402 drives. See the module documentation.
 pub struct DriveNetwork {
     bus: Box<dyn Bus>,
     config: NetworkConfig,
-    drives: Vec<Drive>,
-    /// Node id -> index in `drives` + 1 (0: not ours).
-    slot_of: [u8; 128],
-    heartbeat: HeartbeatConsumer,
-    sync: SyncProducer,
-    master_heartbeat: Option<HeartbeatProducer>,
-    events: Vec<DriveEvent>,
-    events_dropped: u64,
-    phase: Phase,
+    master: CyclicMaster,
+    /// One per drive, in `config.nodes` order.
+    sdo: Vec<SdoLink>,
+    /// Frames the cyclic master produced, on their way to the bus (capacity for one cycle).
+    out: Vec<Frame>,
     /// Drives whose master-heartbeat consumer the last shutdown could not release.
     consumers_left_armed: Vec<u8>,
 }
@@ -131,96 +60,25 @@ fn bus_error(action: &'static str) -> impl FnOnce(crate::can::CanError) -> Drive
 
 impl DriveNetwork {
     /// A network on `bus`; refuses an invalid configuration or one whose worst-case bus load is
-    /// above `config.load_ceiling`.
+    /// above `config.load_ceiling` (see [`CyclicMaster::new`]).
     pub fn new(bus: Box<dyn Bus>, config: NetworkConfig) -> Result<DriveNetwork, DrivesError> {
-        let invalid = |key, rule: &str| DrivesError::InvalidConfig {
-            key,
-            rule: rule.to_string(),
-        };
-        if config.nodes.is_empty() {
-            return Err(invalid("nodes", "at least one drive node id is needed"));
-        }
-        if config.cycle.is_zero() {
-            return Err(invalid("cycle", "the cycle period must be positive"));
-        }
-        if config.heartbeat_timeout <= config.drive_heartbeat {
-            return Err(invalid(
-                "heartbeat_timeout",
-                "must be longer than drive_heartbeat (the drives' producer time)",
-            ));
-        }
-        if config.drive_heartbeat.as_millis() > u16::MAX as u128 || config.drive_heartbeat.is_zero()
-        {
-            return Err(invalid("drive_heartbeat", "must be 1..=65535 ms"));
-        }
-        let mut slot_of = [0u8; 128];
-        for (i, node) in config.nodes.iter().enumerate() {
-            let slot = &mut slot_of[node.get() as usize];
-            if *slot != 0 {
-                return Err(invalid(
-                    "nodes",
-                    &format!("node {} is listed twice", node.get()),
-                ));
-            }
-            *slot = i as u8 + 1;
-        }
-        if let Some(master) = &config.master_heartbeat {
-            if slot_of[master.node.get() as usize] != 0 {
-                return Err(invalid(
-                    "master_heartbeat.node",
-                    &format!("node {} is also a drive", master.node.get()),
-                ));
-            }
-            if master.drive_timeout <= master.period
-                || master.drive_timeout.as_millis() > u16::MAX as u128
-            {
-                return Err(invalid(
-                    "master_heartbeat.drive_timeout",
-                    "must be longer than the master's period and at most 65535 ms",
-                ));
-            }
-        }
-        BusConfig::csp(
-            config.bitrate,
-            config.nodes.len() as u32,
-            1.0 / config.cycle.as_secs_f64(),
-        )
-        .check(config.load_ceiling)?;
-        let sync = SyncProducer::new(config.cycle).map_err(|e| invalid("cycle", &e.to_string()))?;
-        let drives = config
+        let master = CyclicMaster::new(&config)?;
+        let sdo = config
             .nodes
             .iter()
-            .map(|&node| Drive {
-                node,
-                sdo: SdoClient::new(node, config.sdo_timeout),
-                sdo_done: None,
-                driver: state_driver(node.get(), config.transition_timeout, FAULT_RESETS),
-                driver_error: None,
-                enable: false,
-                booted: false,
-                statusword: None,
-                fresh: false,
-                actual: 0,
-                target: 0,
-                last_feedback: None,
-                following_error: false,
-                last_emcy: None,
+            .map(|&node| SdoLink {
+                client: SdoClient::new(node, config.sdo_timeout),
+                done: None,
             })
             .collect();
-        let master_heartbeat = config
-            .master_heartbeat
-            .map(|m| HeartbeatProducer::new(m.node, m.period));
+        // One cycle: the master heartbeat, an RPDO1 per drive, SYNC.
+        let out = Vec::with_capacity(config.nodes.len() + 2);
         Ok(DriveNetwork {
             bus,
             config,
-            drives,
-            slot_of,
-            heartbeat: HeartbeatConsumer::new(),
-            sync,
-            master_heartbeat,
-            events: Vec::with_capacity(EVENT_CAPACITY),
-            events_dropped: 0,
-            phase: Phase::Unconfigured,
+            master,
+            sdo,
+            out,
             consumers_left_armed: Vec::new(),
         })
     }
@@ -230,78 +88,86 @@ impl DriveNetwork {
         &self.config
     }
 
+    /// The per-cycle master.
+    pub fn cyclic(&self) -> &CyclicMaster {
+        &self.master
+    }
+
+    /// The per-cycle master, to run the cycle without this network's bus (bring-up done): the
+    /// caller hands it the frames and sends what it produces. The bus is dropped.
+    pub fn into_cyclic(self) -> CyclicMaster {
+        self.master
+    }
+
     /// Where the network is.
     pub fn phase(&self) -> Phase {
-        self.phase
+        self.master.phase()
     }
 
     /// Number of drives.
     pub fn len(&self) -> usize {
-        self.drives.len()
+        self.master.len()
     }
 
     /// Whether the network has no drives (never true: `new` refuses that).
     pub fn is_empty(&self) -> bool {
-        self.drives.is_empty()
+        self.master.is_empty()
     }
 
     /// The status of drive `index` (in `config.nodes` order).
     pub fn status(&self, index: usize) -> Option<DriveStatus> {
-        let d = self.drives.get(index)?;
-        Some(DriveStatus {
-            node: d.node.get(),
-            statusword: d.statusword,
-            state: d.state(),
-            actual_position: d.actual,
-            target_position: d.target,
-            last_feedback: d.last_feedback,
-            following_error: d.following_error,
-            last_emcy: d.last_emcy,
-            nmt: self.heartbeat.state(d.node),
-            heartbeat_lost: self.heartbeat.is_lost(d.node),
-            enable_requested: d.enable,
-        })
+        self.master.status(index)
     }
 
-    /// Events of the last [`exchange`](Self::exchange) (or blocking call).
+    /// Events of the last [`receive`](Self::receive) (or blocking call).
     pub fn events(&self) -> &[DriveEvent] {
-        &self.events
+        self.master.events()
     }
 
     /// Events that did not fit in the event buffer since the network was created.
     pub fn events_dropped(&self) -> u64 {
-        self.events_dropped
+        self.master.events_dropped()
     }
 
-    /// Set the target positions (counts) for the next RPDOs, one per drive in `config.nodes`
-    /// order (extra values are ignored, missing ones leave the target unchanged). A drive that is
-    /// not in operation enabled is sent its actual position instead, so it never jumps on enable.
+    /// See [`CyclicMaster::set_targets`].
     pub fn set_targets(&mut self, targets: &[i32]) {
-        for (drive, &target) in self.drives.iter_mut().zip(targets) {
-            drive.target = target;
-        }
+        self.master.set_targets(targets)
     }
 
     /// Set one drive's target position (counts).
     pub fn set_target(&mut self, index: usize, target: i32) {
-        if let Some(drive) = self.drives.get_mut(index) {
-            drive.target = target;
-        }
+        self.master.set_target(index, target)
+    }
+
+    /// See [`CyclicMaster::reset_fault`].
+    pub fn reset_fault(&mut self, node: u8) -> Result<(), DrivesError> {
+        self.master.reset_fault(node)
+    }
+
+    /// See [`CyclicMaster::quick_stop_all`].
+    pub fn quick_stop_all(&mut self) {
+        self.master.quick_stop_all()
+    }
+
+    /// Stop enabling every drive (disable voltage from the next exchange).
+    pub fn disable_all(&mut self) {
+        self.master.disable_all()
+    }
+
+    /// Stop enabling drive `node` (it is sent disable voltage from the next exchange).
+    pub fn disable(&mut self, node: u8) -> Result<(), DrivesError> {
+        self.master.disable(node)
+    }
+
+    /// The CiA 402 error that made the master stop enabling `node`, if any.
+    pub fn transition_error(&self, node: u8) -> Option<&Cia402Error> {
+        self.master.transition_error(node)
     }
 
     fn slot(&self, node: u8) -> Result<usize, DrivesError> {
-        match self.slot_of.get(node as usize) {
-            Some(&s) if s != 0 => Ok(s as usize - 1),
-            _ => Err(DrivesError::UnknownNode { node }),
-        }
-    }
-
-    fn push_event(&mut self, event: DriveEvent) {
-        if self.events.len() < EVENT_CAPACITY {
-            self.events.push(event);
-        } else {
-            self.events_dropped += 1;
-        }
+        self.master
+            .index_of(node)
+            .ok_or(DrivesError::UnknownNode { node })
     }
 
     fn send(&mut self, frame: &Frame, action: &'static str) -> Result<(), DrivesError> {
@@ -314,7 +180,7 @@ impl DriveNetwork {
         match self.bus.send(frame) {
             Ok(()) => Ok(()),
             Err(e) if e.is_recoverable() => {
-                self.push_event(DriveEvent::Bus { kind: e.kind() });
+                self.master.on_bus_error(e.kind());
                 Ok(())
             }
             Err(e) => Err(bus_error(action)(e)),
@@ -323,87 +189,13 @@ impl DriveNetwork {
 
     // ---------------------------------------------------------------- receive side
 
-    /// Route one received frame into per-drive state.
+    /// Route one received frame: to the cyclic master, and an SDO response on to its client.
     fn dispatch(&mut self, frame: &Frame, now: Instant) -> Result<(), DrivesError> {
-        let id = frame.id();
-        let (base, node) = match id {
-            0x081..=0x0FF => (cob::EMCY, id - cob::EMCY),
-            0x181..=0x1FF => (cob::TPDO1, id - cob::TPDO1),
-            0x581..=0x5FF => (cob::SDO_TX, id - cob::SDO_TX),
-            0x701..=0x77F => (cob::HEARTBEAT, id - cob::HEARTBEAT),
-            _ => return Ok(()),
-        };
-        let Ok(slot) = self.slot(node as u8) else {
-            return Ok(());
-        };
-        let node = node as u8;
-        match base {
-            cob::EMCY => match Emcy::decode(frame) {
-                Ok((_, emcy)) => {
-                    self.drives[slot].last_emcy = Some(emcy);
-                    self.push_event(DriveEvent::Emcy { node, emcy });
-                }
-                Err(_) => self.push_event(DriveEvent::Malformed { node, cob_id: id }),
-            },
-            cob::TPDO1 => match CspFeedback::decode(frame) {
-                Ok(feedback) => self.on_feedback(slot, feedback, now),
-                Err(_) => self.push_event(DriveEvent::Malformed { node, cob_id: id }),
-            },
-            cob::SDO_TX => {
-                let outcome = self.drives[slot].sdo.handle(frame, now);
-                self.on_sdo_outcome(slot, outcome)?;
-            }
-            _ => match self.heartbeat.handle(frame, now) {
-                Ok(Some(event)) => self.on_heartbeat(slot, event),
-                Ok(None) => {}
-                Err(_) => self.push_event(DriveEvent::Malformed { node, cob_id: id }),
-            },
+        if let Routed::Sdo { index } = self.master.on_frame(frame, now) {
+            let outcome = self.sdo[index].client.handle(frame, now);
+            self.on_sdo_outcome(index, outcome)?;
         }
         Ok(())
-    }
-
-    fn on_feedback(&mut self, slot: usize, feedback: CspFeedback, now: Instant) {
-        let phase = self.phase;
-        let d = &mut self.drives[slot];
-        let node = d.node.get();
-        let before = d.state();
-        d.statusword = Some(feedback.statusword);
-        d.fresh = true;
-        d.actual = feedback.actual_position;
-        d.last_feedback = Some(now);
-        let after = d.state();
-        let sw = Statusword(feedback.statusword);
-        let following_error = after == Some(State::OperationEnabled) && sw.following_error();
-        let rising_following_error = following_error && !d.following_error;
-        d.following_error = following_error;
-        let target = d.target;
-        let was_fault = before.is_some_and(State::is_fault);
-        let is_fault = after.is_some_and(State::is_fault);
-        if is_fault && !was_fault {
-            // A fault in operation: hold the drive disabled until the operator resets it. (While
-            // enabling, the state driver's bounded fault resets handle it.)
-            if phase == Phase::Running {
-                d.enable = false;
-            }
-            if let Some(state) = after {
-                self.push_event(DriveEvent::Fault {
-                    node,
-                    state,
-                    statusword: feedback.statusword,
-                });
-            }
-        } else if was_fault && !is_fault {
-            if let Some(state) = after {
-                self.push_event(DriveEvent::FaultCleared { node, state });
-            }
-        }
-        if rising_following_error {
-            self.push_event(DriveEvent::FollowingError {
-                node,
-                actual_position: feedback.actual_position,
-                target_position: target,
-            });
-        }
     }
 
     fn on_sdo_outcome(
@@ -415,51 +207,16 @@ impl DriveNetwork {
             None => {}
             Some(SdoOutcome::Send(frame)) => self.send(&frame, "send an SDO segment")?,
             Some(SdoOutcome::Uploaded { .. } | SdoOutcome::Downloaded { .. }) => {
-                self.drives[slot].sdo_done = Some(Ok(()));
+                self.sdo[slot].done = Some(Ok(()));
             }
             Some(SdoOutcome::Failed { error, abort }) => {
                 if let Some(abort) = abort {
                     self.send(&abort, "send an SDO abort")?;
                 }
-                self.drives[slot].sdo_done = Some(Err(error));
+                self.sdo[slot].done = Some(Err(error));
             }
         }
         Ok(())
-    }
-
-    fn on_heartbeat(&mut self, slot: usize, event: HeartbeatEvent) {
-        let node = self.drives[slot].node.get();
-        match event {
-            HeartbeatEvent::BootUp { .. } => {
-                if self.phase == Phase::Unconfigured {
-                    self.drives[slot].booted = true;
-                } else {
-                    self.drives[slot].enable = false;
-                    self.push_event(DriveEvent::UnexpectedBootUp { node });
-                }
-            }
-            HeartbeatEvent::StateChanged { from, to, .. } => {
-                let expected = match self.phase {
-                    Phase::Operational | Phase::Running => NmtState::Operational,
-                    _ => NmtState::PreOperational,
-                };
-                if to != expected && self.phase != Phase::Unconfigured {
-                    self.push_event(DriveEvent::NmtStateChanged { node, from, to });
-                }
-            }
-            HeartbeatEvent::Lost {
-                last_state,
-                silent_for,
-                ..
-            } => self.push_event(DriveEvent::HeartbeatLost {
-                node,
-                last_state,
-                silent_for,
-            }),
-            HeartbeatEvent::Resumed { state, .. } => {
-                self.push_event(DriveEvent::HeartbeatResumed { node, state })
-            }
-        }
     }
 
     /// Receive everything waiting, without blocking.
@@ -468,32 +225,25 @@ impl DriveNetwork {
             match self.bus.try_recv() {
                 Ok(Some(received)) => self.dispatch(&received.frame, now)?,
                 Ok(None) => break,
-                Err(e) if e.is_recoverable() => self.push_event(DriveEvent::Bus { kind: e.kind() }),
+                Err(e) if e.is_recoverable() => self.master.on_bus_error(e.kind()),
                 Err(e) => return Err(bus_error("receive")(e)),
             }
         }
         Ok(())
     }
 
-    /// Timeouts that do not need a frame: heartbeat loss, silent SDO servers, master heartbeat.
+    /// Timeouts that do not need a frame: heartbeat loss and the master heartbeat (the cyclic
+    /// master's), silent SDO servers.
     fn service_timers(&mut self, now: Instant) -> Result<(), DrivesError> {
-        while let Some(event) = self.heartbeat.poll(now) {
-            let node = match event {
-                HeartbeatEvent::Lost { node, .. } => node.get(),
-                _ => continue,
-            };
-            if let Ok(slot) = self.slot(node) {
-                self.on_heartbeat(slot, event);
-            }
-        }
-        for slot in 0..self.drives.len() {
-            let outcome = self.drives[slot].sdo.poll(now);
+        self.out.clear();
+        self.master.poll(now, &mut self.out);
+        for slot in 0..self.sdo.len() {
+            let outcome = self.sdo[slot].client.poll(now);
             self.on_sdo_outcome(slot, outcome)?;
         }
-        if let Some(producer) = &mut self.master_heartbeat {
-            if let Some(frame) = producer.poll(now, NmtState::Operational) {
-                self.send(&frame, "send the master heartbeat")?;
-            }
+        for i in 0..self.out.len() {
+            let frame = self.out[i];
+            self.send(&frame, "send the master heartbeat")?;
         }
         Ok(())
     }
@@ -512,134 +262,27 @@ impl DriveNetwork {
     /// so the control loop can compute this cycle's targets from fresh feedback (and act on a
     /// fault it reveals) before [`transmit`](Self::transmit) sends them. No allocation.
     pub fn receive(&mut self, now: Instant) -> Result<(), DrivesError> {
-        self.require_cyclic()?;
-        self.events.clear();
+        self.master.require_cyclic()?;
+        self.master.start_cycle();
         self.drain(now)?;
         self.service_timers(now)
     }
 
     /// The second half of [`exchange`](Self::exchange): one RPDO1 per drive, then SYNC.
     pub fn transmit(&mut self, now: Instant) -> Result<(), DrivesError> {
-        self.require_cyclic()?;
-        for slot in 0..self.drives.len() {
-            let command = self.next_command(slot, now);
-            let node = self.drives[slot].node;
-            self.send_cyclic(&command.encode(node), "send an RPDO")?;
+        self.out.clear();
+        self.master.transmit(now, &mut self.out)?;
+        for i in 0..self.out.len() {
+            let frame = self.out[i];
+            let action = if frame.id() == cob::SYNC {
+                "send SYNC"
+            } else {
+                "send an RPDO"
+            };
+            self.send_cyclic(&frame, action)?;
         }
-        let sync = self.sync.next_frame();
-        self.send_cyclic(&sync, "send SYNC")
-    }
-
-    fn require_cyclic(&self) -> Result<(), DrivesError> {
-        if matches!(self.phase, Phase::Operational | Phase::Running) {
-            Ok(())
-        } else {
-            Err(DrivesError::WrongPhase {
-                operation: "the cyclic exchange",
-                needed: Phase::Operational,
-                actual: self.phase,
-            })
-        }
-    }
-
-    /// The RPDO contents for one drive this cycle.
-    fn next_command(&mut self, slot: usize, now: Instant) -> CspCommand {
-        let d = &mut self.drives[slot];
-        // A quick stop that has run its course leaves the drive switch on disabled: done.
-        if d.driver.target() == State::QuickStopActive && d.state() == Some(State::SwitchOnDisabled)
-        {
-            d.enable = false;
-        }
-        // Step the state driver only on a statusword it has not seen: the answer to a
-        // controlword comes a cycle (or, on a busy bus, more) later, and stepping on stale
-        // statuswords would repeat commands and use up the fault resets before the drive reacts.
-        let fresh = std::mem::take(&mut d.fresh);
-        let controlword = match (d.enable, d.statusword) {
-            (true, Some(sw)) if fresh => match d.driver.step(sw, now) {
-                Ok(DriveStep::Reached(cw) | DriveStep::Send(cw)) => cw.0,
-                Err(error) => {
-                    let stuck_in = d.state();
-                    let target = d.driver.target();
-                    let node = d.node.get();
-                    d.enable = false;
-                    d.driver_error = Some(error);
-                    self.push_event(DriveEvent::TransitionFailed {
-                        node,
-                        stuck_in,
-                        target,
-                    });
-                    0
-                }
-            },
-            // No statusword since the last step: repeat the state driver's command. A new
-            // intent (`quick_stop_all`, `reset_fault`) marks the drive fresh, so it is stepped on
-            // the latest statusword at the next transmit and never waits for a late TPDO.
-            (true, _) => d.driver.last_controlword().0,
-            // Disable voltage: the safe command for a drive the master does not enable.
-            (false, _) => 0,
-        };
-        let d = &mut self.drives[slot];
-        if d.state() != Some(State::OperationEnabled) {
-            d.target = d.actual;
-        }
-        CspCommand {
-            controlword,
-            target_position: d.target,
-        }
-    }
-
-    /// (Re-)enable a drive over the next exchanges: from fault a rising edge of bit 7 first,
-    /// then shutdown, switch on, enable; watch [`status`](Self::status) for operation enabled.
-    pub fn reset_fault(&mut self, node: u8) -> Result<(), DrivesError> {
-        let slot = self.slot(node)?;
-        let timeout = self.config.transition_timeout;
-        let d = &mut self.drives[slot];
-        d.driver = state_driver(node, timeout, FAULT_RESETS);
-        d.driver_error = None;
-        d.enable = true;
-        // Step the new driver on the latest statusword at the next transmit: without a step it
-        // has sent nothing, and a drive whose TPDO is late this cycle would be sent disable
-        // voltage (0x00), dropping an enabled drive out of operation enabled.
-        d.fresh = true;
         Ok(())
     }
-
-    /// Quick stop every enabled drive (controlword 0x02 from the next exchange): each brakes
-    /// with its quick-stop deceleration and ends disabled; [`reset_fault`](Self::reset_fault)
-    /// re-enables one.
-    pub fn quick_stop_all(&mut self) {
-        for d in &mut self.drives {
-            if d.enable {
-                d.driver.set_target(State::QuickStopActive);
-                // Step the driver on the latest statusword at the next transmit, not on the
-                // drive's next answer: otherwise the RPDOs repeat enable operation until a TPDO
-                // arrives, which on a late or lossy bus delays the quick stop by cycles.
-                d.fresh = true;
-            }
-        }
-    }
-
-    /// Stop enabling every drive (disable voltage from the next exchange).
-    pub fn disable_all(&mut self) {
-        for d in &mut self.drives {
-            d.enable = false;
-        }
-    }
-
-    /// Stop enabling drive `node` (it is sent disable voltage from the next exchange).
-    pub fn disable(&mut self, node: u8) -> Result<(), DrivesError> {
-        let slot = self.slot(node)?;
-        self.drives[slot].enable = false;
-        Ok(())
-    }
-
-    /// The CiA 402 error that made the master stop enabling `node`, if any.
-    pub fn transition_error(&self, node: u8) -> Option<&Cia402Error> {
-        let slot = self.slot(node).ok()?;
-        self.drives[slot].driver_error.as_ref()
-    }
-
-    // ---------------------------------------------------------------- blocking helpers
 
     /// Wait for at most `until` for one frame and handle it and the timers.
     fn pump(&mut self, until: Instant) -> Result<(), DrivesError> {
@@ -650,7 +293,7 @@ impl DriveNetwork {
         match self.bus.recv_timeout(wait) {
             Ok(Some(received)) => self.dispatch(&received.frame, Instant::now())?,
             Ok(None) => {}
-            Err(e) if e.is_recoverable() => self.push_event(DriveEvent::Bus { kind: e.kind() }),
+            Err(e) if e.is_recoverable() => self.master.on_bus_error(e.kind()),
             Err(e) => return Err(bus_error("receive")(e)),
         }
         self.service_timers(Instant::now())
@@ -658,8 +301,8 @@ impl DriveNetwork {
 
     fn wait_sdo(&mut self, slot: usize, step: &'static str) -> Result<(), DrivesError> {
         loop {
-            if let Some(done) = self.drives[slot].sdo_done.take() {
-                let node = self.drives[slot].node.get();
+            if let Some(done) = self.sdo[slot].done.take() {
+                let node = self.sdo[slot].client.node().get();
                 return done.map_err(|source| DrivesError::Sdo { node, step, source });
             }
             let deadline = Instant::now() + self.config.sdo_timeout;
@@ -681,13 +324,13 @@ impl DriveNetwork {
         let mut attempts_left = self.config.sdo_retries;
         loop {
             let now = Instant::now();
-            let client = &mut self.drives[slot].sdo;
+            let client = &mut self.sdo[slot].client;
             let frame = match write {
                 Some(data) => client.download(index, sub, data, now),
                 None => client.upload(index, sub, now),
             }
             .map_err(|source| DrivesError::Sdo { node, step, source })?;
-            self.drives[slot].sdo_done = None;
+            self.sdo[slot].done = None;
             self.send(&frame, "send an SDO request")?;
             match self.wait_sdo(slot, step) {
                 Err(DrivesError::Sdo {
@@ -709,7 +352,7 @@ impl DriveNetwork {
         out: &mut [u8],
     ) -> Result<usize, DrivesError> {
         self.sdo_transfer(node, index, sub, None, "SDO upload")?;
-        let data = self.drives[self.slot(node)?].sdo.data();
+        let data = self.sdo[self.slot(node)?].client.data();
         let n = data.len().min(out.len());
         out[..n].copy_from_slice(&data[..n]);
         Ok(data.len())
@@ -759,39 +402,27 @@ impl DriveNetwork {
     /// NMT reset every drive and wait for each boot-up; the error names the nodes that stayed
     /// silent.
     pub fn reset(&mut self) -> Result<(), DrivesError> {
-        self.phase = Phase::Unconfigured;
-        self.events.clear();
-        for d in &mut self.drives {
-            d.booted = false;
-            d.enable = false;
-            d.statusword = None;
-            d.last_feedback = None;
-        }
-        for i in 0..self.drives.len() {
-            let node = self.drives[i].node;
+        self.master.begin_reset();
+        for i in 0..self.config.nodes.len() {
+            let node = self.config.nodes[i];
             let reset = NmtRequest::to_node(NmtCommand::ResetNode, node).encode();
             self.send(&reset, "send NMT reset node")?;
         }
         let deadline = Instant::now() + self.config.boot_timeout;
         let mut resend_at = Instant::now() + self.config.boot_timeout / 4;
-        while self.drives.iter().any(|d| !d.booted) {
+        while self.master.not_booted().next().is_some() {
             if Instant::now() >= deadline {
                 return Err(DrivesError::BootTimeout {
-                    missing: self
-                        .drives
-                        .iter()
-                        .filter(|d| !d.booted)
-                        .map(|d| d.node.get())
-                        .collect(),
+                    missing: self.master.not_booted().map(NodeId::get).collect(),
                     timeout: self.config.boot_timeout,
                 });
             }
             // A boot-up can be lost like any frame: ask the silent nodes again now and then.
             if Instant::now() >= resend_at {
                 resend_at += self.config.boot_timeout / 4;
-                for i in 0..self.drives.len() {
-                    if !self.drives[i].booted {
-                        let node = self.drives[i].node;
+                for i in 0..self.config.nodes.len() {
+                    let node = self.config.nodes[i];
+                    if self.master.not_booted().any(|n| n == node) {
                         let reset = NmtRequest::to_node(NmtCommand::ResetNode, node).encode();
                         self.send(&reset, "send NMT reset node")?;
                     }
@@ -799,18 +430,8 @@ impl DriveNetwork {
             }
             self.pump(deadline)?;
         }
-        let now = Instant::now();
-        for d in &self.drives {
-            // Monitoring starts once the drive has its producer time (see `configure`).
-            self.heartbeat.unwatch(d.node);
-        }
-        if let Some(producer) = &mut self.master_heartbeat {
-            producer.restart(now);
-        }
-        // What arrived until every drive booted belongs to their life before the NMT reset (an
-        // EMCY sent while the reset was on its way); from here on, a fault is bring-up's.
-        self.events.clear();
-        self.phase = Phase::PreOperational;
+        // Heartbeat monitoring starts once a drive has its producer time (see `configure`).
+        self.master.end_reset(Instant::now());
         Ok(())
     }
 
@@ -844,42 +465,6 @@ impl DriveNetwork {
                 Err(e) => return Err(bus_error("receive")(e)),
             }
         }
-    }
-
-    /// A fault or an EMCY (other than 0x0000, "no error") during bring-up is an error, not
-    /// something to reset on the way to operation enabled: it says something went wrong (a
-    /// drive that missed the master's heartbeat, a wiring fault) and the operator must see it.
-    fn refuse_fault(&self, step: &'static str) -> Result<(), DrivesError> {
-        for event in &self.events {
-            let (node, emcy) = match *event {
-                DriveEvent::Emcy { node, emcy } if emcy.code != 0 => (node, Some(emcy.code)),
-                DriveEvent::Fault { node, .. } => (node, None),
-                _ => continue,
-            };
-            let statusword = self
-                .slot(node)
-                .ok()
-                .and_then(|slot| self.drives[slot].statusword);
-            return Err(DrivesError::FaultDuringBringUp {
-                node,
-                step,
-                emcy,
-                statusword,
-            });
-        }
-        if let Some(d) = self
-            .drives
-            .iter()
-            .find(|d| d.state().is_some_and(State::is_fault))
-        {
-            return Err(DrivesError::FaultDuringBringUp {
-                node: d.node.get(),
-                step,
-                emcy: d.last_emcy.map(|e| e.code).filter(|&c| c != 0),
-                statusword: d.statusword,
-            });
-        }
-        Ok(())
     }
 
     /// The SDO writes that configure one drive, in order.
@@ -917,16 +502,16 @@ impl DriveNetwork {
     /// Configure every drive by SDO in pre-operational, check that 0x6061 shows CSP, and read
     /// the statusword and actual position so the first RPDO holds the drive where it is.
     pub fn configure(&mut self) -> Result<(), DrivesError> {
-        if self.phase != Phase::PreOperational {
+        if self.phase() != Phase::PreOperational {
             return Err(DrivesError::WrongPhase {
                 operation: "SDO configuration",
                 needed: Phase::PreOperational,
-                actual: self.phase,
+                actual: self.phase(),
             });
         }
         let csp = ModeOfOperation::CyclicSyncPosition.code();
-        for slot in 0..self.drives.len() {
-            let node = self.drives[slot].node;
+        for slot in 0..self.config.nodes.len() {
+            let node = self.config.nodes[slot];
             for write in self.configuration_writes(node) {
                 self.sdo_download_step(
                     node.get(),
@@ -960,86 +545,67 @@ impl DriveNetwork {
             }
             // 0x1017 is written: from now on a heartbeat is due every producer period. Count
             // from now, so a drive that never sends one is still caught.
-            self.heartbeat
-                .watch_from(node, self.config.heartbeat_timeout, Instant::now());
+            self.master.watch_heartbeat(slot, Instant::now());
             let statusword = self.sdo_read_u32(node.get(), objects::STATUSWORD, 0)? as u16;
             let actual = self.sdo_read_u32(node.get(), objects::POSITION_ACTUAL, 0)? as i32;
-            let d = &mut self.drives[slot];
-            d.statusword = Some(statusword);
-            d.fresh = true;
-            d.actual = actual;
-            d.target = actual;
-            self.refuse_fault("SDO configuration in pre-operational")?;
+            self.master.configured(slot, statusword, actual);
+            self.master
+                .refuse_fault("SDO configuration in pre-operational")?;
         }
         Ok(())
     }
 
     /// NMT start every drive: PDOs begin to flow with the next SYNC.
     pub fn start(&mut self) -> Result<(), DrivesError> {
-        if self.phase != Phase::PreOperational {
+        if self.phase() != Phase::PreOperational {
             return Err(DrivesError::WrongPhase {
                 operation: "NMT start",
                 needed: Phase::PreOperational,
-                actual: self.phase,
+                actual: self.phase(),
             });
         }
-        for i in 0..self.drives.len() {
-            let node = self.drives[i].node;
+        for i in 0..self.config.nodes.len() {
+            let node = self.config.nodes[i];
             let start = NmtRequest::to_node(NmtCommand::Start, node).encode();
             self.send(&start, "send NMT start")?;
         }
-        self.phase = Phase::Operational;
+        self.master.set_phase(Phase::Operational);
         Ok(())
     }
 
     /// Run the cyclic exchange (blocking, at the configured cycle) until every drive is in
     /// operation enabled: shutdown -> switch on -> enable, each transition supervised.
     pub fn enable(&mut self) -> Result<(), DrivesError> {
-        if self.phase != Phase::Operational {
+        if self.phase() != Phase::Operational {
             return Err(DrivesError::WrongPhase {
                 operation: "enable",
                 needed: Phase::Operational,
-                actual: self.phase,
+                actual: self.phase(),
             });
         }
-        let timeout = self.config.transition_timeout;
-        for d in &mut self.drives {
-            // No fault resets: a fault here is an error (`refuse_fault`), never cleared quietly.
-            d.driver = state_driver(d.node.get(), timeout, 0);
-            d.driver_error = None;
-            d.enable = true;
-        }
+        // No fault resets: a fault here is an error (`refuse_fault`), never cleared quietly.
+        self.master.arm_for_enable();
         let started = Instant::now();
         let mut next = started;
         loop {
             let now = Instant::now();
             self.receive(now)?;
-            self.refuse_fault("enable")?;
+            self.master.refuse_fault("enable")?;
             self.transmit(now)?;
-            for d in &self.drives {
-                if let Some(source) = &d.driver_error {
-                    return Err(DrivesError::Cia402 {
-                        node: d.node.get(),
-                        step: "enable (shutdown -> switch on -> enable operation)",
-                        source: source.clone(),
-                    });
-                }
+            if let Some((node, source)) = self.master.first_transition_error() {
+                return Err(DrivesError::Cia402 {
+                    node,
+                    step: "enable (shutdown -> switch on -> enable operation)",
+                    source: source.clone(),
+                });
             }
-            if self
-                .drives
-                .iter()
-                .all(|d| d.state() == Some(State::OperationEnabled))
-            {
-                self.phase = Phase::Running;
+            let stuck = self.master.first_not_enabled();
+            if stuck.is_none() {
+                self.master.set_phase(Phase::Running);
                 return Ok(());
             }
             let waited = now.saturating_duration_since(started);
             if waited > self.config.enable_timeout {
-                let stuck = self
-                    .drives
-                    .iter()
-                    .find(|d| d.state() != Some(State::OperationEnabled))
-                    .map(|d| (d.node.get(), d.state(), d.statusword));
                 if let Some((node, state, statusword)) = stuck {
                     return Err(DrivesError::EnableTimeout {
                         node,
@@ -1070,9 +636,9 @@ impl DriveNetwork {
         if self.config.master_heartbeat.is_none() {
             return;
         }
-        for slot in 0..self.drives.len() {
-            let node = self.drives[slot].node;
-            let silent = self.heartbeat.is_lost(node);
+        for slot in 0..self.config.nodes.len() {
+            let node = self.config.nodes[slot];
+            let silent = self.master.status(slot).is_some_and(|s| s.heartbeat_lost);
             if silent
                 || self
                     .sdo_download_step(
@@ -1096,49 +662,30 @@ impl DriveNetwork {
     /// Returns the nodes that were still enabled when the time ran out (empty when all stopped).
     pub fn shutdown(&mut self) -> Result<Vec<u8>, DrivesError> {
         let mut still_enabled = Vec::new();
-        if matches!(self.phase, Phase::Operational | Phase::Running) {
+        if matches!(self.phase(), Phase::Operational | Phase::Running) {
             self.disable_all();
             let started = Instant::now();
             loop {
                 self.exchange(Instant::now())?;
-                let enabled = |d: &Drive| {
-                    matches!(
-                        d.state(),
-                        Some(State::OperationEnabled | State::QuickStopActive)
-                    )
-                };
-                if !self.drives.iter().any(enabled) {
+                if self.master.still_enabled().next().is_none() {
                     break;
                 }
                 if started.elapsed() > self.config.transition_timeout {
-                    still_enabled = self
-                        .drives
-                        .iter()
-                        .filter(|d| enabled(d))
-                        .map(|d| d.node.get())
-                        .collect();
+                    still_enabled = self.master.still_enabled().collect();
                     break;
                 }
                 std::thread::sleep(self.config.cycle);
             }
         }
         self.release_heartbeat_consumers();
-        for i in 0..self.drives.len() {
-            let node = self.drives[i].node;
+        for i in 0..self.config.nodes.len() {
+            let node = self.config.nodes[i];
             let preop = NmtRequest::to_node(NmtCommand::EnterPreOperational, node).encode();
             self.send(&preop, "send NMT enter pre-operational")?;
         }
-        self.phase = Phase::PreOperational;
+        self.master.set_phase(Phase::PreOperational);
         Ok(still_enabled)
     }
-}
-
-/// Fault resets (rising edges of bit 7) tried per operator reset before giving up.
-const FAULT_RESETS: u8 = 3;
-
-/// A state driver toward operation enabled.
-fn state_driver(node: u8, timeout: Duration, fault_resets: u8) -> StateDriver {
-    StateDriver::new(node, State::OperationEnabled, timeout).with_fault_resets(fault_resets)
 }
 
 /// What a frame with `cob_id` says about its sender when it is a master's (see
@@ -1172,7 +719,7 @@ impl std::fmt::Debug for DriveNetwork {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("DriveNetwork")
             .field("bus", &self.bus.name())
-            .field("phase", &self.phase)
+            .field("phase", &self.phase())
             .field("nodes", &self.config.nodes)
             .finish()
     }
