@@ -16,7 +16,7 @@ use cannula::canopen::emcy::code;
 use cannula::canopen::pdo::CspCommand;
 use cannula::canopen::{cob, NodeId};
 use cannula::cia402::State;
-use cannula::drives::{DriveEvent, DriveNetwork, Phase};
+use cannula::drives::{CyclicMaster, DriveEvent, Phase};
 
 use lockstep::{controlwords, Fate, Lockstep, Sent};
 
@@ -29,11 +29,11 @@ const FAULT_RESET: u16 = 0x80;
 
 /// When the master last heard drive `node`'s TPDO1.
 fn fed_at(ls: &Lockstep, node: u8) -> Option<std::time::Instant> {
-    ls.net.status(node as usize - 1).unwrap().last_feedback
+    ls.master.status(node as usize - 1).unwrap().last_feedback
 }
 
 /// The daemon's enable (and fault recovery): every drive's state driver re-armed.
-fn re_enable_every_drive(net: &mut DriveNetwork) {
+fn re_enable_every_drive(net: &mut CyclicMaster) {
     for node in NODES {
         net.reset_fault(node).unwrap();
     }
@@ -57,7 +57,7 @@ fn assert_no_drive_dropped(cycles: &[Sent]) {
 
 /// After a quick stop the master sends quick stop until the drive, braked, is in switch on
 /// disabled, then disable voltage: never enable operation again.
-fn assert_quick_stop_runs_its_course(ls: &Lockstep, node: u8, after: &[u16]) {
+fn assert_quick_stop_runs_its_course(ls: &mut Lockstep, node: u8, after: &[u16]) {
     let stops = after.iter().take_while(|&&cw| cw == QUICK_STOP).count();
     assert!(
         after[stops..].iter().all(|&cw| cw == DISABLE_VOLTAGE),
@@ -71,7 +71,7 @@ fn assert_quick_stop_runs_its_course(ls: &Lockstep, node: u8, after: &[u16]) {
 #[test]
 fn each_cycle_is_one_rpdo_per_drive_then_sync_and_a_late_tpdo_arrives_when_scripted() {
     let mut ls = Lockstep::new();
-    assert_eq!(ls.net.phase(), Phase::Running);
+    assert_eq!(ls.master.phase(), Phase::Running);
     for node in NODES {
         assert_eq!(ls.node(node, |n| n.state()), State::OperationEnabled);
     }
@@ -81,7 +81,7 @@ fn each_cycle_is_one_rpdo_per_drive_then_sync_and_a_late_tpdo_arrives_when_scrip
             .map(|&node| {
                 let command = CspCommand {
                     controlword: ENABLE_OPERATION,
-                    target_position: ls.net.status(node as usize - 1).unwrap().target_position,
+                    target_position: ls.master.status(node as usize - 1).unwrap().target_position,
                 };
                 command.encode(NodeId::new(node).unwrap())
             })
@@ -119,7 +119,10 @@ fn each_cycle_is_one_rpdo_per_drive_then_sync_and_a_late_tpdo_arrives_when_scrip
     ls.idle(1);
     assert_eq!(fed_at(&ls), Some(ls.time_of(9)));
     // The other drives were never affected.
-    assert_eq!(ls.net.status(0).unwrap().last_feedback, Some(ls.time_of(9)));
+    assert_eq!(
+        ls.master.status(0).unwrap().last_feedback,
+        Some(ls.time_of(9))
+    );
 }
 
 /// 895bca5: `quick_stop_all` repeated enable operation to a drive until its next TPDO, so with
@@ -142,7 +145,7 @@ fn a_quick_stop_goes_out_in_the_cycle_it_is_decided_while_a_drives_tpdos_run_thr
     assert_eq!(ls.node(3, |n| n.state()), State::QuickStopActive);
     let after = ls.idle(40);
     for node in NODES {
-        assert_quick_stop_runs_its_course(&ls, node, &controlwords(&after, node));
+        assert_quick_stop_runs_its_course(&mut ls, node, &controlwords(&after, node));
     }
 }
 
@@ -181,7 +184,7 @@ fn an_emcys_quick_stop_reaches_a_drive_whose_tpdo_is_late_in_the_cycle_of_the_em
     // It no longer follows its target from this SYNC on: it brakes.
     assert_eq!(ls.node(2, |n| n.state()), State::QuickStopActive);
     let after = ls.idle(40);
-    assert_quick_stop_runs_its_course(&ls, 2, &controlwords(&after, 2));
+    assert_quick_stop_runs_its_course(&mut ls, 2, &controlwords(&after, 2));
 }
 
 /// df5f62e: the daemon's enable re-arms every drive (`reset_fault`), and a drive whose TPDO
@@ -206,7 +209,12 @@ fn re_enabling_keeps_an_enabled_drive_enabled_while_its_tpdo_is_one_cycle_late()
             controlwords(&cycles, node)
         );
         assert_eq!(ls.node(node, |n| n.state()), State::OperationEnabled);
-        assert!(ls.net.status(node as usize - 1).unwrap().enable_requested);
+        assert!(
+            ls.master
+                .status(node as usize - 1)
+                .unwrap()
+                .enable_requested
+        );
     }
     assert_no_drive_dropped(&cycles);
 }

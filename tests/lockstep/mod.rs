@@ -1,14 +1,15 @@
 //! The master's cycle against the simulated drives in lockstep: one thread, a scripted clock,
 //! every frame handed over by hand, and chosen TPDOs delayed or dropped for chosen cycles.
 //!
-//! The seam is a [`Bus`] whose far side is the simulated nodes themselves ([`SimNode`], sans-IO):
-//! a frame the master sends is handled by every node at once, at the scripted time, and what the
-//! nodes answer waits in the master's receive queue until its next `receive`. Nothing runs
-//! between two calls of the test, so a cycle's outcome depends on the script alone.
+//! Both sides are sans-IO: the master is the [`CyclicMaster`], the drives are [`SimNode`]s. A
+//! frame the master produces is handled by every node at once, at the scripted time, and what
+//! the nodes answer waits in the master's queue until the next cycle hands it to `on_frame`.
+//! No bus, no thread, no lock, no sleep: a cycle's outcome depends on the script alone.
 //!
-//! Bring-up is `DriveNetwork::bring_up` as the daemon runs it (blocking, on the wall clock; the
-//! nodes answer within the master's `send`, so it never waits for them). The scripted clock
-//! starts after it: cycle `k` runs at `base + k * cycle`.
+//! Bring-up is `DriveNetwork::bring_up` as the daemon runs it (blocking, on the wall clock,
+//! through a [`Bus`] whose far side is the same nodes; they answer within the master's `send`,
+//! so it never waits for them). Then `DriveNetwork::into_cyclic` hands over the cyclic master
+//! and the bus is gone. The scripted clock starts there: cycle `k` runs at `base + k * cycle`.
 #![allow(dead_code)]
 
 use std::collections::VecDeque;
@@ -19,7 +20,7 @@ use cannula::can::{Bus, CanError, Frame, Received, Timestamp};
 use cannula::canopen::cob;
 use cannula::canopen::pdo::{CspCommand, CspFeedback};
 use cannula::cia402::AxisConfig;
-use cannula::drives::{DriveEvent, DriveNetwork, NetworkConfig};
+use cannula::drives::{CyclicMaster, DriveEvent, DriveNetwork, NetworkConfig, Routed};
 use cannula::sim::config::default_axes;
 use cannula::sim::{NodeConfig, SimNode};
 
@@ -98,6 +99,22 @@ impl Wire {
         self.out = out;
         self.route_out();
     }
+
+    /// A frame from the master: every node handles it now; it is recorded once the scripted
+    /// clock runs.
+    fn deliver(&mut self, frame: &Frame) {
+        let now = self.now();
+        if self.clock.is_some() {
+            let cycle = self.cycle;
+            self.sent.push((cycle, *frame));
+        }
+        let mut out = std::mem::take(&mut self.out);
+        for node in &mut self.nodes {
+            node.handle(frame, now, &mut out);
+        }
+        self.out = out;
+        self.route_out();
+    }
 }
 
 fn lock(wire: &Mutex<Wire>) -> MutexGuard<'_, Wire> {
@@ -105,26 +122,15 @@ fn lock(wire: &Mutex<Wire>) -> MutexGuard<'_, Wire> {
     wire.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// The master's end of the wire. (A `Bus` must be `Send`, hence the mutex; only this thread
-/// ever takes it.)
-struct LockstepBus {
+/// The master's end of the wire during bring-up. (A `Bus` must be `Send`, hence the mutex;
+/// only this thread ever takes it, and the cycles run without it.)
+struct BringUpBus {
     wire: Arc<Mutex<Wire>>,
 }
 
-impl Bus for LockstepBus {
+impl Bus for BringUpBus {
     fn send(&mut self, frame: &Frame) -> Result<(), CanError> {
-        let mut w = lock(&self.wire);
-        let now = w.now();
-        if w.clock.is_some() {
-            let cycle = w.cycle;
-            w.sent.push((cycle, *frame));
-        }
-        let mut out = std::mem::take(&mut w.out);
-        for node in &mut w.nodes {
-            node.handle(frame, now, &mut out);
-        }
-        w.out = out;
-        w.route_out();
+        lock(&self.wire).deliver(frame);
         Ok(())
     }
 
@@ -150,7 +156,7 @@ impl Bus for LockstepBus {
     }
 
     fn name(&self) -> &str {
-        "lockstep"
+        "lockstep bring-up"
     }
 }
 
@@ -166,7 +172,7 @@ pub struct Sent {
     pub rpdos: Vec<(u8, CspCommand)>,
     /// Every frame sent, raw, in order.
     pub frames: Vec<Frame>,
-    /// The events the master's receive reported this cycle.
+    /// The events the master reported this cycle before the control step.
     pub events: Vec<DriveEvent>,
 }
 
@@ -190,10 +196,12 @@ pub fn controlwords(cycles: &[Sent], node: u8) -> Vec<u16> {
 }
 
 pub struct Lockstep {
-    pub net: DriveNetwork,
-    wire: Arc<Mutex<Wire>>,
+    pub master: CyclicMaster,
+    wire: Wire,
     base: Instant,
     pub axes: Vec<AxisConfig>,
+    /// The master's frames of one step, on their way to the nodes.
+    out: Vec<Frame>,
 }
 
 impl Lockstep {
@@ -216,28 +224,35 @@ impl Lockstep {
             out: Vec::new(),
         }));
         let config = NetworkConfig::from_axes(&axes, CYCLE).unwrap();
-        let bus = LockstepBus { wire: wire.clone() };
+        let bus = BringUpBus { wire: wire.clone() };
         let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
         net.bring_up().unwrap();
+        // The bus goes with the network: the wire is ours alone from here on.
+        let master = net.into_cyclic();
+        let Ok(wire) = Arc::try_unwrap(wire) else {
+            panic!("the bring-up bus outlived the network");
+        };
+        let mut wire = wire.into_inner().unwrap_or_else(|e| e.into_inner());
         let base = Instant::now();
-        // What the nodes answered to bring-up's last cycle arrives at the first receive.
-        lock(&wire).clock = Some(base);
+        // What the nodes answered to bring-up's last cycle arrives at the first cycle.
+        wire.clock = Some(base);
         Lockstep {
-            net,
+            master,
             wire,
             base,
             axes,
+            out: Vec::new(),
         }
     }
 
     /// The TPDO1 of `node` answering the SYNC of `cycle` meets `fate`.
     pub fn script(&mut self, node: u8, cycle: usize, fate: Fate) {
-        lock(&self.wire).script.push((node, cycle, fate));
+        self.wire.script.push((node, cycle, fate));
     }
 
     /// The cycle the next [`cycle`](Self::cycle) call runs.
     pub fn next_cycle(&self) -> usize {
-        lock(&self.wire).cycle
+        self.wire.cycle
     }
 
     /// The scripted time of cycle `k`.
@@ -246,29 +261,39 @@ impl Lockstep {
     }
 
     /// One cycle as the control loop runs it: the nodes' time passes to this cycle's instant,
-    /// late frames due now arrive, the master receives, `decide` acts on what it saw (the
-    /// control step), and the master transmits its RPDOs and SYNC, which the nodes handle.
-    pub fn cycle(&mut self, decide: impl FnOnce(&mut DriveNetwork)) -> Sent {
+    /// late frames due now arrive, the master takes every frame waiting (`on_frame`) and lets
+    /// its timers run (`poll`: a master heartbeat goes out here, as `DriveNetwork::receive`
+    /// sends it), `decide` acts on what it saw (the control step), and the master's RPDOs and
+    /// SYNC (`transmit`) go to the nodes, which handle them.
+    pub fn cycle(&mut self, decide: impl FnOnce(&mut CyclicMaster)) -> Sent {
         let k = self.next_cycle();
         let now = self.time_of(k);
-        {
-            let mut w = lock(&self.wire);
-            w.clock = Some(now);
-            w.tick();
-            let (due, later): (Vec<_>, Vec<_>) = std::mem::take(&mut w.held)
-                .into_iter()
-                .partition(|&(at, _)| at <= k);
-            w.held = later;
-            // Late frames are older than what the last cycle's SYNC brought: they come first.
-            for (_, frame) in due.into_iter().rev() {
-                w.to_master.push_front(frame);
-            }
+        let w = &mut self.wire;
+        w.clock = Some(now);
+        w.tick();
+        let (due, later): (Vec<_>, Vec<_>) = std::mem::take(&mut w.held)
+            .into_iter()
+            .partition(|&(at, _)| at <= k);
+        w.held = later;
+        // Late frames are older than what the last cycle's SYNC brought: they come first.
+        for (_, frame) in due.into_iter().rev() {
+            w.to_master.push_front(frame);
         }
-        self.net.receive(now).unwrap();
-        let events = self.net.events().to_vec();
-        decide(&mut self.net);
-        self.net.transmit(now).unwrap();
-        let mut w = lock(&self.wire);
+        self.master.start_cycle();
+        while let Some(frame) = self.wire.to_master.pop_front() {
+            let routed = self.master.on_frame(&frame, now);
+            assert!(
+                !matches!(routed, Routed::Sdo { .. }),
+                "cycle {k}: an SDO response after bring-up: {frame:?}"
+            );
+        }
+        self.master.poll(now, &mut self.out);
+        self.send_out();
+        let events = self.master.events().to_vec();
+        decide(&mut self.master);
+        self.master.transmit(now, &mut self.out).unwrap();
+        self.send_out();
+        let w = &mut self.wire;
         w.cycle += 1;
         let frames: Vec<Frame> = w
             .sent
@@ -289,15 +314,22 @@ impl Lockstep {
         }
     }
 
+    /// The master's frames produced so far this cycle, to the nodes in order.
+    fn send_out(&mut self) {
+        for frame in std::mem::take(&mut self.out) {
+            self.wire.deliver(&frame);
+        }
+    }
+
     /// Run cycles with nothing decided.
     pub fn idle(&mut self, n: usize) -> Vec<Sent> {
         (0..n).map(|_| self.cycle(|_| {})).collect()
     }
 
     /// Apply `f` to the simulated node `node` (to inject a fault, read its state).
-    pub fn node<R>(&self, node: u8, f: impl FnOnce(&mut SimNode) -> R) -> R {
-        let mut w = lock(&self.wire);
-        let n = w
+    pub fn node<R>(&mut self, node: u8, f: impl FnOnce(&mut SimNode) -> R) -> R {
+        let n = self
+            .wire
             .nodes
             .iter_mut()
             .find(|n| n.node_id() == node)
@@ -307,7 +339,7 @@ impl Lockstep {
 
     /// TPDO1s of `node` waiting for the master (queued or held late), decoded.
     pub fn in_flight(&self, node: u8) -> Vec<CspFeedback> {
-        let w = lock(&self.wire);
+        let w = &self.wire;
         let id = cob::TPDO1 + node as u16;
         w.to_master
             .iter()
