@@ -732,3 +732,307 @@ impl std::fmt::Debug for CyclicMaster {
             .finish()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! What the lockstep tests (tests/drives_lockstep.rs) do not reach: frames no simulated
+    //! drive sends (short, garbage, remote, from strangers), calls for drives that are not
+    //! ours, the event buffer's limit, the heartbeat timers and the phase guard.
+
+    use super::*;
+
+    const NODES: [u8; 3] = [1, 2, 3];
+    const OPERATION_ENABLED: u16 = 0x1237;
+    const FAULT: u16 = 0x0208;
+
+    fn master(phase: Phase) -> CyclicMaster {
+        let nodes = NODES.iter().map(|&n| NodeId::new(n).unwrap()).collect();
+        let mut m =
+            CyclicMaster::new(&NetworkConfig::new(nodes, Duration::from_millis(2))).unwrap();
+        m.set_phase(phase);
+        m
+    }
+
+    fn frame(id: u16, data: &[u8]) -> Frame {
+        Frame::new(id, data).unwrap()
+    }
+
+    fn tpdo(node: u8, statusword: u16, actual_position: i32) -> Frame {
+        CspFeedback {
+            statusword,
+            actual_position,
+        }
+        .encode(NodeId::new(node).unwrap())
+    }
+
+    /// Every drive's status, to compare before and after.
+    fn statuses(m: &CyclicMaster) -> Vec<DriveStatus> {
+        (0..m.len()).map(|i| m.status(i).unwrap()).collect()
+    }
+
+    /// Every identifier, every length, several byte patterns and remote frames, in every phase:
+    /// no panic, the routing follows the COB-ID alone, and the events stay within their buffer.
+    #[test]
+    fn any_frame_in_any_phase_is_routed_by_its_cob_id_and_never_panics() {
+        let t0 = Instant::now();
+        for phase in [
+            Phase::Unconfigured,
+            Phase::PreOperational,
+            Phase::Operational,
+            Phase::Running,
+        ] {
+            let mut m = master(phase);
+            m.arm_for_enable();
+            let mut out = Vec::new();
+            for id in 0..=Frame::MAX_ID {
+                let node = (id & 0x7F) as u8;
+                let ours = NODES.contains(&node);
+                let expected = match id & !0x7F {
+                    0x080 | 0x180 | 0x700 if ours => Routed::Taken,
+                    0x580 if ours => Routed::Sdo {
+                        index: node as usize - 1,
+                    },
+                    _ => Routed::Ignored,
+                };
+                let mut frames: Vec<Frame> = (0..=8u8)
+                    .map(|dlc| Frame::remote(id, dlc).unwrap())
+                    .collect();
+                for byte in [0x00, 0x05, 0x7F, 0x80, 0xFF] {
+                    for len in 0..=8 {
+                        frames.push(frame(id, &[byte; 8][..len]));
+                    }
+                }
+                for (k, f) in frames.iter().enumerate() {
+                    let now = t0 + Duration::from_micros(id as u64 * 100 + k as u64);
+                    assert_eq!(m.on_frame(f, now), expected, "{phase:?} {f:?}");
+                    assert!(m.events().len() <= EVENT_CAPACITY);
+                }
+                let now = t0 + Duration::from_micros(id as u64 * 100 + 99);
+                m.poll(now, &mut out);
+                if m.transmit(now, &mut out).is_ok() {
+                    assert!(matches!(phase, Phase::Operational | Phase::Running));
+                }
+                m.start_cycle();
+                out.clear();
+            }
+        }
+    }
+
+    /// A drive's TPDO1, EMCY or heartbeat of the wrong length (or a remote frame) is an event
+    /// naming the drive and the COB-ID, and leaves what the master knows of the drive alone.
+    #[test]
+    fn a_short_or_remote_frame_from_a_drive_is_malformed_and_changes_nothing() {
+        let mut m = master(Phase::Running);
+        let now = Instant::now();
+        m.on_frame(&tpdo(2, OPERATION_ENABLED, 1234), now);
+        m.start_cycle();
+        let before = statuses(&m);
+        for f in [
+            frame(0x182, &[0x37, 0x12]),
+            frame(0x182, &[0x37, 0x12, 0, 0, 0, 0, 0]),
+            Frame::remote(0x182, 6).unwrap(),
+            frame(0x082, &[0x10, 0x32, 0x01]),
+            frame(0x702, &[]),
+            frame(0x702, &[0x05, 0x05]),
+            // Not an NMT state at all.
+            frame(0x702, &[0x42]),
+        ] {
+            assert_eq!(m.on_frame(&f, now), Routed::Taken);
+            assert_eq!(
+                m.events().last(),
+                Some(&DriveEvent::Malformed {
+                    node: 2,
+                    cob_id: f.id()
+                }),
+                "{f:?}"
+            );
+        }
+        assert_eq!(m.events().len(), 7);
+        assert_eq!(statuses(&m), before);
+    }
+
+    /// A TPDO1, EMCY or heartbeat from a node that is not one of ours (another device on the
+    /// bus, a misconfigured drive) is ignored: no event, no drive changes.
+    #[test]
+    fn frames_from_a_node_that_is_not_ours_are_ignored() {
+        let mut m = master(Phase::Running);
+        let now = Instant::now();
+        let before = statuses(&m);
+        for f in [
+            tpdo(9, FAULT, -5),
+            frame(0x089, &[0x10, 0x32, 0x01, 0, 0, 0, 0, 0]),
+            frame(0x709, &[0x00]),
+            frame(0x589, &[0x60, 0, 0x10, 0, 0, 0, 0, 0]),
+            // Node 0 and the master's own heartbeat id.
+            frame(0x180, &[0; 6]),
+            frame(0x77F, &[0x05]),
+        ] {
+            assert_eq!(m.on_frame(&f, now), Routed::Ignored, "{f:?}");
+        }
+        assert!(m.events().is_empty(), "{:?}", m.events());
+        assert_eq!(statuses(&m), before);
+    }
+
+    /// Calls naming a drive that is not configured fail or do nothing; they never panic or
+    /// touch another drive.
+    #[test]
+    fn calls_for_a_drive_that_is_not_configured_fail_or_do_nothing() {
+        let mut m = master(Phase::Running);
+        let before = statuses(&m);
+        for node in [0, 4, 127, 128, 255] {
+            assert!(matches!(
+                m.reset_fault(node),
+                Err(DrivesError::UnknownNode { node: n }) if n == node
+            ));
+            assert!(matches!(
+                m.disable(node),
+                Err(DrivesError::UnknownNode { .. })
+            ));
+            assert!(m.transition_error(node).is_none());
+            assert_eq!(m.index_of(node), None);
+        }
+        m.set_target(3, 99);
+        m.set_target(usize::MAX, 99);
+        m.set_targets(&[]);
+        assert_eq!(m.status(3), None);
+        assert_eq!(statuses(&m), before);
+        // Extra targets are ignored, the others taken in order.
+        m.set_targets(&[10, 20, 30, 40]);
+        let targets: Vec<i32> = statuses(&m).iter().map(|s| s.target_position).collect();
+        assert_eq!(targets, [10, 20, 30]);
+    }
+
+    /// Outside the cyclic phases `transmit` refuses and produces nothing.
+    #[test]
+    fn transmit_refuses_before_nmt_start_and_writes_nothing() {
+        for phase in [Phase::Unconfigured, Phase::PreOperational] {
+            let mut m = master(phase);
+            let mut out = Vec::new();
+            assert!(matches!(
+                m.transmit(Instant::now(), &mut out),
+                Err(DrivesError::WrongPhase { .. })
+            ));
+            assert!(out.is_empty());
+        }
+    }
+
+    /// One RPDO1 per drive in configuration order, then SYNC; a drive the master does not
+    /// enable is sent disable voltage, and, not in operation enabled, its actual position
+    /// instead of its target.
+    #[test]
+    fn transmit_is_one_rpdo_per_drive_in_order_then_sync() {
+        let mut m = master(Phase::Running);
+        let now = Instant::now();
+        m.on_frame(&tpdo(1, OPERATION_ENABLED, 100), now);
+        m.on_frame(&tpdo(2, 0x0250, 200), now); // switch on disabled
+        m.on_frame(&tpdo(3, OPERATION_ENABLED, 300), now);
+        m.reset_fault(1).unwrap();
+        m.reset_fault(3).unwrap();
+        m.set_targets(&[150, 250, 350]);
+        let mut out = Vec::with_capacity(4);
+        m.transmit(now, &mut out).unwrap();
+        let expected =
+            [(1, 0x0F, 150), (2, 0x00, 200), (3, 0x0F, 350)].map(|(node, cw, target)| {
+                CspCommand {
+                    controlword: cw,
+                    target_position: target,
+                }
+                .encode(NodeId::new(node).unwrap())
+            });
+        assert_eq!(out[..3], expected);
+        assert_eq!(out[3], frame(cob::SYNC, &[]));
+        assert_eq!(out.len(), 4);
+    }
+
+    /// A drive that faults in operation is reported once and held disabled from the next
+    /// transmit; its clearing is reported too.
+    #[test]
+    fn a_fault_in_operation_is_reported_once_and_the_drive_held_disabled() {
+        let mut m = master(Phase::Running);
+        let now = Instant::now();
+        m.on_frame(&tpdo(2, OPERATION_ENABLED, 0), now);
+        m.reset_fault(2).unwrap();
+        m.on_frame(&tpdo(2, FAULT, 0), now);
+        m.on_frame(&tpdo(2, FAULT, 0), now);
+        let faults = m
+            .events()
+            .iter()
+            .filter(|e| matches!(e, DriveEvent::Fault { node: 2, .. }))
+            .count();
+        assert_eq!(faults, 1, "{:?}", m.events());
+        assert!(!m.status(1).unwrap().enable_requested);
+        let mut out = Vec::new();
+        m.transmit(now, &mut out).unwrap();
+        assert_eq!(CspCommand::decode(&out[1]).unwrap().controlword, 0x00);
+        m.start_cycle();
+        m.on_frame(&tpdo(2, 0x0250, 0), now); // switch on disabled
+        assert_eq!(
+            m.events(),
+            [DriveEvent::FaultCleared {
+                node: 2,
+                state: State::SwitchOnDisabled
+            }]
+        );
+    }
+
+    /// More events than the buffer holds in one cycle are counted, not stored; the next cycle
+    /// starts empty.
+    #[test]
+    fn events_beyond_the_buffer_are_counted_and_the_next_cycle_starts_empty() {
+        let mut m = master(Phase::Running);
+        let now = Instant::now();
+        let short = frame(0x181, &[0]);
+        for _ in 0..EVENT_CAPACITY + 10 {
+            m.on_frame(&short, now);
+        }
+        assert_eq!(m.events().len(), EVENT_CAPACITY);
+        assert_eq!(m.events_dropped(), 10);
+        m.start_cycle();
+        assert!(m.events().is_empty());
+        assert_eq!(m.events_dropped(), 10);
+    }
+
+    /// The heartbeat consumer: a watched drive silent for its consumer time is reported lost
+    /// once by `poll`, then resumed when heard; the master heartbeat comes out of `poll` at its
+    /// period.
+    #[test]
+    fn poll_reports_a_silent_drive_once_and_produces_the_master_heartbeat_at_its_period() {
+        let mut m = master(Phase::Running);
+        let t0 = Instant::now();
+        m.end_reset(t0);
+        m.set_phase(Phase::Running);
+        m.watch_heartbeat(0, t0);
+        let ms = |n| t0 + Duration::from_millis(n);
+        let heartbeat = frame(0x77F, &[0x05]);
+        let mut out = Vec::new();
+        m.poll(t0, &mut out);
+        assert!(out.is_empty(), "the first one a period after the reset");
+        m.poll(ms(100), &mut out);
+        assert_eq!(out, [heartbeat]);
+        m.poll(ms(150), &mut out);
+        m.poll(ms(200), &mut out);
+        assert_eq!(out, [heartbeat, heartbeat]);
+        // Drive 1 is silent from t0 on (its consumer time is 300 ms); drives 2 and 3 are not
+        // watched.
+        m.poll(ms(299), &mut out);
+        assert!(m.events().is_empty(), "{:?}", m.events());
+        m.poll(ms(300), &mut out);
+        m.poll(ms(350), &mut out);
+        assert!(matches!(
+            m.events(),
+            [DriveEvent::HeartbeatLost { node: 1, .. }]
+        ));
+        assert!(m.status(0).unwrap().heartbeat_lost);
+        assert_eq!(out.len(), 3, "heartbeats at 100, 200, 300 ms: {out:?}");
+        m.start_cycle();
+        m.on_frame(&frame(0x701, &[0x05]), ms(360));
+        assert_eq!(
+            m.events(),
+            [DriveEvent::HeartbeatResumed {
+                node: 1,
+                state: NmtState::Operational
+            }]
+        );
+        assert!(!m.status(0).unwrap().heartbeat_lost);
+    }
+}
