@@ -276,7 +276,11 @@ impl CyclicMaster {
         })
     }
 
-    /// Events since the last [`start_cycle`](Self::start_cycle).
+    /// Events since the last [`start_cycle`](Self::start_cycle). Those [`transmit`](Self::transmit)
+    /// adds (a state driver's failed transition) and a refused send reported with
+    /// [`on_bus_error`](Self::on_bus_error) after it are only here until the next
+    /// `start_cycle`: a caller that reads events after `poll` alone, as the control loop does
+    /// through `DriveNetwork::receive`, never sees them.
     pub fn events(&self) -> &[DriveEvent] {
         &self.events
     }
