@@ -7,7 +7,8 @@
 //! sends the frames it produces. No allocation after [`CyclicMaster::new`].
 //!
 //! One cycle, as [`DriveNetwork`](super::DriveNetwork)'s `receive` and `transmit` run it:
-//! 1. [`start_cycle`](CyclicMaster::start_cycle): the last cycle's events are forgotten;
+//! 1. [`start_cycle`](CyclicMaster::start_cycle): the last cycle's events are forgotten (but
+//!    those its transmit raised, which the control step reads now);
 //! 2. [`on_frame`](CyclicMaster::on_frame) for every frame received since, in bus order (an SDO
 //!    response is handed back, [`Routed::Sdo`], for the blocking side's SDO client);
 //! 3. [`poll`](CyclicMaster::poll): heartbeat losses, and the master heartbeat when it is due;
@@ -135,6 +136,9 @@ pub struct CyclicMaster {
     sync: SyncProducer,
     master_heartbeat: Option<HeartbeatProducer>,
     events: Vec<DriveEvent>,
+    /// Where the events of the last `transmit` (and of refused sends after it) begin: they are
+    /// kept past the next `start_cycle`, so the control step that follows reads them.
+    transmit_events_from: Option<usize>,
     events_dropped: u64,
     phase: Phase,
 }
@@ -226,6 +230,7 @@ impl CyclicMaster {
                 .master_heartbeat
                 .map(|m| HeartbeatProducer::new(m.node, m.period)),
             events: Vec::with_capacity(EVENT_CAPACITY),
+            transmit_events_from: None,
             events_dropped: 0,
             phase: Phase::Unconfigured,
         })
@@ -276,11 +281,10 @@ impl CyclicMaster {
         })
     }
 
-    /// Events since the last [`start_cycle`](Self::start_cycle). Those [`transmit`](Self::transmit)
-    /// adds (a state driver's failed transition) and a refused send reported with
-    /// [`on_bus_error`](Self::on_bus_error) after it are only here until the next
-    /// `start_cycle`: a caller that reads events after `poll` alone, as the control loop does
-    /// through `DriveNetwork::receive`, never sees them.
+    /// Events since the last [`start_cycle`](Self::start_cycle), and those of the
+    /// [`transmit`](Self::transmit) before it (a state driver's failed transition, a refused
+    /// send reported with [`on_bus_error`](Self::on_bus_error)): the control step reads events
+    /// after `poll`, so a transmit's events reach it in the next cycle, in the order they came.
     pub fn events(&self) -> &[DriveEvent] {
         &self.events
     }
@@ -369,9 +373,15 @@ impl CyclicMaster {
 
     // ---------------------------------------------------------------- receive side
 
-    /// A new cycle: the last one's events are forgotten.
+    /// A new cycle: the last one's events are forgotten, except those of its transmit, which
+    /// the control step has not seen yet.
     pub fn start_cycle(&mut self) {
-        self.events.clear();
+        match self.transmit_events_from.take() {
+            Some(from) => {
+                self.events.drain(..from.min(self.events.len()));
+            }
+            None => self.events.clear(),
+        }
     }
 
     /// Take one received frame into the drives' state. Never fails: a frame that is not a
@@ -526,6 +536,9 @@ impl CyclicMaster {
         out: &mut impl Extend<Frame>,
     ) -> Result<(), DrivesError> {
         self.require_cyclic()?;
+        if self.transmit_events_from.is_none() {
+            self.transmit_events_from = Some(self.events.len());
+        }
         for slot in 0..self.drives.len() {
             let command = self.next_command(slot, now);
             out.extend(std::iter::once(command.encode(self.drives[slot].node)));
@@ -603,6 +616,7 @@ impl CyclicMaster {
     pub(super) fn begin_reset(&mut self) {
         self.phase = Phase::Unconfigured;
         self.events.clear();
+        self.transmit_events_from = None;
         for d in &mut self.drives {
             d.booted = false;
             d.enable = false;
@@ -627,6 +641,7 @@ impl CyclicMaster {
             producer.restart(now);
         }
         self.events.clear();
+        self.transmit_events_from = None;
         self.phase = Phase::PreOperational;
     }
 
@@ -994,6 +1009,35 @@ mod tests {
         m.start_cycle();
         assert!(m.events().is_empty());
         assert_eq!(m.events_dropped(), 10);
+    }
+
+    /// What a transmit raises (a refused send after it, here) reaches the control step of the
+    /// next cycle, which reads events after `start_cycle` and the frames: it was lost before,
+    /// cleared by the next receive before the loop looked. Then it is gone like any other.
+    #[test]
+    fn a_transmits_events_are_read_in_the_next_cycle_then_forgotten() {
+        let mut m = master(Phase::Running);
+        let now = Instant::now();
+        let mut out = Vec::new();
+        m.transmit(now, &mut out).unwrap();
+        m.on_bus_error(ErrorKind::TxBusy);
+        m.start_cycle();
+        m.on_frame(&frame(0x181, &[0]), now); // a short TPDO1 of this cycle
+        assert!(
+            matches!(
+                m.events(),
+                [
+                    DriveEvent::Bus {
+                        kind: ErrorKind::TxBusy
+                    },
+                    DriveEvent::Malformed { .. }
+                ]
+            ),
+            "{:?}",
+            m.events()
+        );
+        m.start_cycle();
+        assert!(m.events().is_empty(), "{:?}", m.events());
     }
 
     /// The heartbeat consumer: a watched drive silent for its consumer time is reported lost
