@@ -1,7 +1,7 @@
 //! Forward kinematics: each region is a circular arc in the untwisted backbone frame; the tip
 //! pose is their product, rolled by the innermost tube's angle.
 
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 use super::linalg::min_eigenvalue;
 use super::{Equilibrium, Joints, KinError, Model, Region, Regions, MAX_TUBES};
@@ -57,21 +57,26 @@ pub struct BackbonePoint {
     pub position_mm: [f64; 3],
 }
 
-/// Transform of an arc of curvature vector `k` over length `l` (untwisted frame).
+/// Transform of an arc of curvature vector `k` over length `l` (untwisted frame): a rotation by
+/// the bend angle `x = |k| l` about `(-k_y, k_x, 0) / |k|`. One `sin_cos` of `x / 2` gives it
+/// all: `1 - cos x = 2 sin^2(x/2)` (no cancellation for small bends), `sin x = 2 sin(x/2)
+/// cos(x/2)`, and the rotation's quaternion `(cos(x/2), sin(x/2) / x (-k_y l, k_x l, 0))`.
 #[inline]
 pub(crate) fn arc_transform(k: [f64; 2], l: f64) -> Isometry3<f64> {
     let (kx, ky) = (k[0], k[1]);
     let kk = kx * kx + ky * ky;
     let x = kk.sqrt() * l; // bend angle
-                           // (1 - cos x)/x^2 and sin(x)/x with series near 0.
-    let (a, b) = if x < 1e-4 {
+    let (sh, ch) = (0.5 * x).sin_cos();
+    // (1 - cos x)/x^2, sin(x)/x and sin(x/2)/x, with series near 0.
+    let (a, b, c) = if x < 1e-4 {
         let x2 = x * x;
-        (0.5 - x2 / 24.0, 1.0 - x2 / 6.0)
+        (0.5 - x2 / 24.0, 1.0 - x2 / 6.0, 0.5 - x2 / 48.0)
     } else {
-        ((1.0 - x.cos()) / (x * x), x.sin() / x)
+        let c = sh / x;
+        (2.0 * c * c, 2.0 * c * ch, c)
     };
     let t = Vector3::new(kx * l * l * a, ky * l * l * a, l * b);
-    let r = UnitQuaternion::from_scaled_axis(Vector3::new(-ky * l, kx * l, 0.0));
+    let r = UnitQuaternion::new_unchecked(Quaternion::new(ch, -ky * l * c, kx * l * c, 0.0));
     Isometry3::from_parts(Translation3::from(t), r)
 }
 
@@ -218,4 +223,48 @@ pub fn minimal_alignment(z: &Vector3<f64>) -> UnitQuaternion<f64> {
 /// The frame with tangent `z` (unit) and roll `roll_rad` in the convention of [`roll_of`].
 pub fn frame_from_direction_roll(z: &Vector3<f64>, roll_rad: f64) -> UnitQuaternion<f64> {
     minimal_alignment(z) * roll(roll_rad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The closed form as it was written before the one-`sin_cos` form: two trigonometric
+    /// evaluations for the translation and the quaternion from the scaled axis.
+    fn arc_reference(k: [f64; 2], l: f64) -> Isometry3<f64> {
+        let (kx, ky) = (k[0], k[1]);
+        let x = (kx * kx + ky * ky).sqrt() * l;
+        let (a, b) = if x < 1e-4 {
+            (0.5 - x * x / 24.0, 1.0 - x * x / 6.0)
+        } else {
+            ((1.0 - x.cos()) / (x * x), x.sin() / x)
+        };
+        let t = Vector3::new(kx * l * l * a, ky * l * l * a, l * b);
+        let r = UnitQuaternion::from_scaled_axis(Vector3::new(-ky * l, kx * l, 0.0));
+        Isometry3::from_parts(Translation3::from(t), r)
+    }
+
+    #[test]
+    fn one_sin_cos_arc_matches_the_reference_form() {
+        let mut worst = (0.0f64, 0.0f64);
+        for (i, kx) in [0.0, 1e-9, -3e-6, 2e-4, 0.004, -0.02, 0.05]
+            .into_iter()
+            .enumerate()
+        {
+            for ky in [0.0, 5e-7, -0.003, 0.03] {
+                for l in [0.0, 1e-6, 0.5, 20.0, 110.0, 300.0 + i as f64] {
+                    let (a, b) = (arc_transform([kx, ky], l), arc_reference([kx, ky], l));
+                    let dp = (a.translation.vector - b.translation.vector).norm();
+                    // Quaternion coordinates (an angle from acos is no finer than 1e-8).
+                    let (qa, qb) = (a.rotation.coords, b.rotation.coords);
+                    let dr = (qa - qb).norm().min((qa + qb).norm());
+                    assert!((a.rotation.norm() - 1.0).abs() < 1e-15);
+                    worst = (worst.0.max(dp / l.max(1.0)), worst.1.max(dr));
+                }
+            }
+        }
+        // The reference's `1 - cos x` loses digits for small bends (x ~ 1e-4: 3e-13 of the
+        // length); the half-angle form does not.
+        assert!(worst.0 < 1e-12 && worst.1 < 1e-14, "{worst:?}");
+    }
 }
