@@ -1,12 +1,13 @@
 //! Criterion benches of the control loop's kinematics on the three-tube bench model:
 //! forward kinematics (equilibrium + tip pose), the Jacobian, warm IK (target 0.1 mm away, with
-//! and without the null-space objectives; the loop's 0.01 mm solve) and cold IK (from the home
+//! and without the null-space objectives; the loop's 0.01 mm solve, with the Jacobian it carries
+//! from cycle to cycle and without) and cold IK (from the home
 //! configuration, and from the seed table).
 
 use std::hint::black_box;
 
 use cannula::config::Config;
-use cannula::kinematics::{IkOptions, IkTarget, Joints, Model, PathOptions};
+use cannula::kinematics::{IkCache, IkOptions, IkTarget, Joints, Model, PathOptions};
 use criterion::{criterion_group, criterion_main, Criterion};
 
 fn model() -> Model {
@@ -86,9 +87,47 @@ fn bench(c: &mut Criterion) {
                 .unwrap()
         })
     });
-    // The loop's solve: warm IK plus the continuation step from the commanded joints.
+    // The loop's solve: warm IK plus the continuation step from the commanded joints, with the
+    // IK cache as the loop carries it: 50 cycles of 0.01 mm along x from `q` first (the cached
+    // Jacobian is then whatever those cycles left: taken up to 0.5 mm of joint motion back),
+    // then the next cycle's solve, each iteration from a copy of that cache.
     let path = PathOptions::default();
+    let mut cache = IkCache::default();
+    let (mut q_run, mut theta_run) = (q, sol.equilibrium.theta_rad);
+    let mut tip_run = IkTarget::from_solution(&sol, false, false);
+    for _ in 0..50 {
+        tip_run.position_mm.x += 0.01;
+        let r = m
+            .inverse_warm_on_path_cached(
+                &tip_run,
+                &q_run,
+                &theta_run[..3],
+                &loop_opts,
+                &path,
+                &mut cache,
+            )
+            .unwrap();
+        assert!(r.reachable);
+        (q_run, theta_run) = (r.joints, r.solution.equilibrium.theta_rad);
+    }
+    tip_run.position_mm.x += 0.01;
     c.bench_function("ik_warm_on_path_control_loop_0.01mm", |b| {
+        b.iter(|| {
+            let mut c = cache;
+            m.inverse_warm_on_path_cached(
+                black_box(&tip_run),
+                &q_run,
+                &theta_run[..3],
+                &loop_opts,
+                &path,
+                &mut c,
+            )
+            .unwrap()
+        })
+    });
+    // The same cycle without a cached Jacobian (the loop's first cycle, or one whose cache no
+    // longer serves), from `q`.
+    c.bench_function("ik_warm_on_path_control_loop_0.01mm_fresh_jacobian", |b| {
         let mut step = IkTarget::from_solution(&sol, false, false);
         step.position_mm.x += 0.01;
         b.iter(|| {

@@ -8,7 +8,7 @@ mod alloc_support;
 
 use alloc_support::{assert_the_counter_counts, counted};
 use cannula::config::Config;
-use cannula::kinematics::{IkOptions, IkTarget, Joints, Model, PathOptions};
+use cannula::kinematics::{IkCache, IkOptions, IkTarget, Joints, Model, PathOptions};
 
 #[test]
 fn the_counter_counts() {
@@ -28,6 +28,7 @@ fn hot_path_does_not_allocate() {
     let home = Joints::new(&[-205.0, -150.0, -125.0], &[0.0, 0.6, -0.5]).unwrap();
     let home_sol = m.forward(&home, None).unwrap();
     let mut reached_on_path = 0;
+    let mut cache = IkCache::default();
 
     let mut reached = 0;
     let ((), counts) = counted(|| {
@@ -50,6 +51,18 @@ fn hot_path_does_not_allocate() {
                 .inverse_warm_on_path(&target, &q, sol.theta(), &loop_opts, &path)
                 .unwrap();
             reached_on_path += w.reachable as usize;
+            // The same with the loop's cache carried from solve to solve (as move_tip does).
+            let wc = m
+                .inverse_warm_on_path_cached(
+                    &target,
+                    &q,
+                    sol.theta(),
+                    &loop_opts,
+                    &path,
+                    &mut cache,
+                )
+                .unwrap();
+            reached_on_path += wc.reachable as usize;
             if k % 50 == 0 {
                 let c = m.inverse_cold(&target, &table, &opts).unwrap();
                 let walked = m
@@ -66,7 +79,7 @@ fn hot_path_does_not_allocate() {
     assert_eq!(counts.allocations, 0, "allocations on the hot path");
     assert!(reached > 150, "warm IK reached only {reached} of 200");
     assert!(
-        reached_on_path > 150,
-        "{reached_on_path} of 200 on the path"
+        reached_on_path > 300,
+        "{reached_on_path} of 400 on the path (200 without the cache, 200 with)"
     );
 }

@@ -13,7 +13,7 @@
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::kinematics::{
-    IkOptions, IkResult, IkTarget, Joints, KinError, Model, PathOptions, MAX_TUBES,
+    IkCache, IkOptions, IkResult, IkTarget, Joints, KinError, Model, PathOptions, MAX_TUBES,
 };
 
 /// Joints in loop order: extensions of tubes 1..n, then rotations of tubes 1..n.
@@ -201,6 +201,8 @@ pub struct TipMotion {
     /// Decelerating to rest on the path (`stop`).
     braking: bool,
     last_ik: Option<IkResult>,
+    /// The warm IK's Jacobian, carried from cycle to cycle.
+    ik_cache: IkCache,
 }
 
 /// Attempts to shrink the path step when a joint limit binds, before giving up on the cycle.
@@ -232,6 +234,7 @@ impl TipMotion {
             divergence_mm,
             braking: false,
             last_ik: None,
+            ik_cache: IkCache::default(),
         }
     }
 
@@ -243,6 +246,11 @@ impl TipMotion {
 
     pub fn path(&self) -> &TipPath {
         &self.path
+    }
+
+    /// The warm IK's cache (how often its Jacobian served).
+    pub fn ik_cache(&self) -> &IkCache {
+        &self.ik_cache
     }
 
     pub fn progress(&self) -> f64 {
@@ -376,19 +384,20 @@ impl TipMotion {
 
     /// The loop's warm IK for path point `s`, following the branch from the current joints.
     fn solve_at(
-        &self,
+        &mut self,
         model: &Model,
         s: f64,
         ik_options: &IkOptions,
     ) -> Result<IkResult, TipMotionError> {
         let n = self.joints.n;
         model
-            .inverse_warm_on_path(
+            .inverse_warm_on_path_cached(
                 &self.path.target_at(s),
                 &self.joints,
                 &self.theta[..n],
                 ik_options,
                 &PathOptions::default(),
+                &mut self.ik_cache,
             )
             .map_err(|source| TipMotionError::Kinematics { s, source })
     }
@@ -631,6 +640,10 @@ mod tests {
         assert!(last.finished);
         assert!(last.ik.reachable);
         assert!((last.ik.solution.position() - goal.position_mm).norm() < 1e-6);
+        // Most cycles stepped with the Jacobian carried from an earlier one (each checked
+        // above against Newton at the answer's joints).
+        let cache = motion.ik_cache();
+        assert!(cache.reused > 4 * cache.taken, "{cache:?}");
         // The whole way, the straight configuration's shape was another branch.
         assert!(apart_min > 1.0, "branches only {apart_min} mm apart");
     }

@@ -6,7 +6,7 @@ use nalgebra::Vector3;
 
 use super::forward::frame_from_direction_roll;
 use super::linalg::{cholesky_solve, lu_solve};
-use super::{ForwardSolution, Joints, KinError, Model, MAX_TUBES};
+use super::{ForwardSolution, Jacobian, Joints, KinError, Model, MAX_TUBES};
 
 const MAX_JOINTS: usize = 2 * MAX_TUBES;
 /// Travel (2 per tube) and telescoping (2 per pair) constraints.
@@ -197,6 +197,82 @@ pub struct IkResult {
     pub iterations: u32,
 }
 
+/// The control loop's warm-solve state, carried from one cycle to the next: the last Jacobian
+/// the solver took, with the joints and tube angles it was taken at. A solve that starts within
+/// [`JACOBIAN_REUSE_MM`] of those joints (in the joint metric) and [`JACOBIAN_REUSE_RAD`] of those
+/// angles (the same branch) steps with it instead of taking a new one: a Jacobian costs about
+/// three equilibria, and from one cycle to the next it hardly changes. The Jacobian only shapes
+/// the steps: every iterate's tip, and so the answer's, comes from an equilibrium solve at its
+/// joints, and a step that converges slowly (or fails) takes a fresh Jacobian, which then
+/// replaces the cached one. One cache belongs to one model and one sequence of solves.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct IkCache {
+    entry: Option<CachedJacobian>,
+    /// Solves that started with the cached Jacobian.
+    pub reused: u32,
+    /// Jacobians taken (a solve may take more than one).
+    pub taken: u32,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct CachedJacobian {
+    joints: Joints,
+    theta: [f64; MAX_TUBES],
+    jacobian: Jacobian,
+}
+
+/// A cached Jacobian serves solves that start within this distance (mm, rotations in the joint
+/// metric) of the joints it was taken at.
+pub const JACOBIAN_REUSE_MM: f64 = 0.5;
+/// ...and whose start angles are within this of the angles it was taken at (rad, each tube).
+pub const JACOBIAN_REUSE_RAD: f64 = 0.05;
+
+impl IkCache {
+    /// Forget the cached Jacobian (the next solve takes a fresh one).
+    pub fn clear(&mut self) {
+        self.entry = None;
+    }
+
+    /// The cached Jacobian, when it serves a solve starting at `q` in the angles `theta`.
+    pub(crate) fn valid_for(
+        &self,
+        model: &Model,
+        q: &Joints,
+        theta: &[f64; MAX_TUBES],
+    ) -> Option<&Jacobian> {
+        let c = self.entry.as_ref()?;
+        let n = model.n;
+        if c.joints.n != n || c.jacobian.n != n {
+            return None;
+        }
+        let metric = model.redundancy.metric(n);
+        let d2: f64 = (0..n)
+            .map(|i| {
+                let db = q.beta_mm[i] - c.joints.beta_mm[i];
+                let da = q.alpha_rad[i] - c.joints.alpha_rad[i];
+                metric[i] * db * db + metric[n + i] * da * da
+            })
+            .sum();
+        let same_branch = (0..n).all(|i| (theta[i] - c.theta[i]).abs() <= JACOBIAN_REUSE_RAD);
+        // `d2 <=` is false for NaN: a broken entry is never used.
+        (d2 <= JACOBIAN_REUSE_MM * JACOBIAN_REUSE_MM && same_branch).then_some(&c.jacobian)
+    }
+
+    #[cfg(test)]
+    pub(crate) fn set_for_test(
+        &mut self,
+        joints: Joints,
+        theta: [f64; MAX_TUBES],
+        jacobian: Jacobian,
+    ) {
+        self.entry = Some(CachedJacobian {
+            joints,
+            theta,
+            jacobian,
+        });
+    }
+}
+
 /// Precomputed configurations spread over the joint space with their tip poses: the seeds of a
 /// cold inverse kinematics solve (built once, off the loop; searching it does not allocate).
 #[derive(Debug, Clone)]
@@ -297,6 +373,9 @@ struct Lm {
     tip: nalgebra::Isometry3<f64>,
     res: Residual,
     cost: f64,
+    /// The last Jacobian taken (or the cache's), and whether this solve took it.
+    jac: Option<Jacobian>,
+    jac_taken: Option<(Joints, [f64; MAX_TUBES])>,
     /// Residual Jacobian rows (m x 2n) and `J^T J`, from the last refresh.
     jr: [[f64; MAX_JOINTS]; 6],
     a: [[f64; MAX_JOINTS]; MAX_JOINTS],
@@ -305,6 +384,8 @@ struct Lm {
     lambda: f64,
     need_jacobian: bool,
     iterations: u32,
+    /// Jacobians taken.
+    jacobians: u32,
     converged: bool,
 }
 
@@ -487,6 +568,67 @@ impl Model {
         warm_theta: Option<&[f64]>,
         options: &IkOptions,
     ) -> Result<IkResult, KinError> {
+        let (st, _) = self.solve_state(target, initial, warm_theta, options, None)?;
+        Ok(self.result_of(&st, options, true))
+    }
+
+    /// The answer of a solve's final state, with the full forward solution at its joints (or,
+    /// without `full`, only its equilibrium and tip: no margin and strain).
+    fn result_of(&self, st: &Lm, options: &IkOptions, full: bool) -> IkResult {
+        let reachable = reached(&st.res, options);
+        IkResult {
+            joints: st.q,
+            solution: if full {
+                self.solution_from(st.eq)
+            } else {
+                self.solution_light(st.eq, st.tip)
+            },
+            converged: st.converged || reachable,
+            reachable,
+            position_error_mm: st.res.position_error,
+            direction_error_rad: st.res.direction_error,
+            roll_error_rad: st.res.roll_error,
+            iterations: st.iterations,
+        }
+    }
+
+    /// The warm solve the control loop runs: [`Model::inverse`] without restarts, starting with
+    /// the cache's Jacobian when it serves (and leaving the last Jacobian taken in it). Besides
+    /// the answer, the start's equilibrium when the start was feasible as given (`initial` is
+    /// then the start exactly, and the equilibrium the one at `initial` from `warm_theta`).
+    pub(crate) fn inverse_warm_cached(
+        &self,
+        target: &IkTarget,
+        initial: &Joints,
+        warm_theta: &[f64],
+        options: &IkOptions,
+        cache: &mut IkCache,
+    ) -> Result<(IkResult, Option<super::Equilibrium>), KinError> {
+        self.check_shape(initial)?;
+        let (st, start) =
+            self.solve_state(target, initial, Some(warm_theta), options, Some(cache))?;
+        if let (Some(jacobian), Some((joints, theta))) = (st.jac, st.jac_taken) {
+            cache.entry = Some(CachedJacobian {
+                joints,
+                theta,
+                jacobian,
+            });
+        }
+        let start_eq = (start.0 == *initial).then_some(start.1);
+        // The caller reports the continuation's equilibrium: no margin and strain work here.
+        Ok((self.result_of(&st, options, false), start_eq))
+    }
+
+    /// The LM run and the null-space phase from `initial` (projected onto the feasible set):
+    /// the final state, and the projected start with its equilibrium.
+    fn solve_state(
+        &self,
+        target: &IkTarget,
+        initial: &Joints,
+        warm_theta: Option<&[f64]>,
+        options: &IkOptions,
+        mut cache: Option<&mut IkCache>,
+    ) -> Result<(Lm, (Joints, super::Equilibrium)), KinError> {
         let n = self.n;
         let w = options.orientation_weight_mm_per_rad;
         let mut q = *initial;
@@ -505,32 +647,41 @@ impl Model {
             tip,
             cost: res.cost(),
             res,
+            jac: None,
+            jac_taken: None,
             jr: [[0.0; MAX_JOINTS]; 6],
             a: [[0.0; MAX_JOINTS]; MAX_JOINTS],
             d: [0.0; MAX_JOINTS],
             lambda: options.initial_damping,
             need_jacobian: true,
             iterations: 0,
+            jacobians: 0,
             converged: false,
         };
+        if let Some(c) = cache.as_deref_mut() {
+            if let Some(jac) = c.valid_for(self, &q, &eq.theta_rad).copied() {
+                // Stepping with it: the first step is then not "fresh" (a failure or a slow
+                // convergence takes a new Jacobian).
+                self.lm_rows(target, &mut st, &jac, w);
+                st.jac = Some(jac);
+                c.reused += 1;
+            }
+        }
         self.lm_run(target, &mut st, options, options.max_iterations);
-        if options.null_space_iterations > 0 && reached(&st.res, options) {
+        // A budget within the position tolerance (a start already on the target: the loop
+        // holding still) would move the joints by less than the tolerance: no null-space step.
+        let budget = options.null_step_ratio * task_distance;
+        if options.null_space_iterations > 0
+            && reached(&st.res, options)
+            && budget > options.position_tolerance_mm
+        {
             let anchor = options.anchor.unwrap_or(q);
-            let budget = options.null_step_ratio * task_distance;
             self.null_space_phase(target, &mut st, &anchor, options, budget);
         }
-        let reachable = reached(&st.res, options);
-        let solution = self.solution_from(st.eq);
-        Ok(IkResult {
-            joints: st.q,
-            solution,
-            converged: st.converged || reachable,
-            reachable,
-            position_error_mm: st.res.position_error,
-            direction_error_rad: st.res.direction_error,
-            roll_error_rad: st.res.roll_error,
-            iterations: st.iterations,
-        })
+        if let Some(c) = cache {
+            c.taken += st.jacobians;
+        }
+        Ok((st, (q, eq)))
     }
 
     /// The residual Jacobian (m x 2n rows), `J^T J` and the damping diagonal at the state's
@@ -538,13 +689,23 @@ impl Model {
     /// step tends to the `W`-minimum-norm step as the damping falls. `false` when the Jacobian
     /// fails (at a snap).
     fn lm_jacobian(&self, target: &IkTarget, st: &mut Lm, w: f64) -> bool {
-        let n = self.n;
-        let nj = 2 * n;
         let sol = self.solution_light(st.eq, st.tip);
         let jac = match self.jacobian(&st.q, &sol) {
             Ok(j) => j,
             Err(_) => return false,
         };
+        st.jac = Some(jac);
+        st.jac_taken = Some((st.q, st.eq.theta_rad));
+        st.jacobians += 1;
+        self.lm_rows(target, st, &jac, w);
+        true
+    }
+
+    /// The residual rows, `J^T J` and the damping diagonal from a tip Jacobian (the state's own
+    /// or a cached one) at the state's tip direction.
+    fn lm_rows(&self, target: &IkTarget, st: &mut Lm, jac: &Jacobian, w: f64) {
+        let n = self.n;
+        let nj = 2 * n;
         let z = st.tip.rotation * Vector3::z();
         for c in 0..nj {
             let v = jac.linear.column(c);
@@ -582,7 +743,6 @@ impl Model {
             st.d[i] = scale * metric[i] + 1e-6;
         }
         st.need_jacobian = false;
-        true
     }
 
     /// Levenberg-Marquardt iterations on the task from the state, at most `max_iterations`.
@@ -709,12 +869,17 @@ impl Model {
             if budget.is_nan() || budget <= 1e-9 {
                 break;
             }
-            // The LM's last Jacobian is a few small steps old: the loop's solve projects with
-            // it; the off-loop solves take a fresh one after the first null-space step.
-            if (st.need_jacobian || (k > 0 && options.margin_objectives))
-                && !self.lm_jacobian(target, st, w)
-            {
-                break;
+            // The LM's last Jacobian (or the cache's) is a few small steps old: a solve without
+            // the margin objectives (the loop's) projects with it, and its correction steps
+            // take a fresh one if they converge slowly; with them (off the loop), a fresh one
+            // when the LM's last step converged slowly, and after every null-space step.
+            let refresh = st.jac.is_none() || (margins && (st.need_jacobian || k > 0));
+            if refresh {
+                if !self.lm_jacobian(target, st, w) {
+                    break;
+                }
+            } else {
+                st.need_jacobian = false;
             }
             let Some(grad) = self.objective_gradient(&st.q, &st.eq, anchor, margins) else {
                 break;
@@ -773,11 +938,13 @@ impl Model {
                         cost: res.cost(),
                         res,
                         iterations: 0,
+                        jacobians: 0,
                         converged: false,
                         ..*st
                     };
                     self.lm_run(target, &mut trial, options, NULL_CORRECTION_ITERATIONS);
                     st.iterations += trial.iterations;
+                    st.jacobians += trial.jacobians;
                     if reached(&trial.res, options) {
                         let ft = self.objective(&trial.q, &trial.eq, anchor, margins);
                         if ft < f - 1e-12 * (1.0 + f.abs()) {
@@ -791,6 +958,7 @@ impl Model {
                                 .sqrt();
                             budget -= moved;
                             trial.iterations = st.iterations;
+                            trial.jacobians = st.jacobians;
                             trial.converged = true;
                             *st = trial;
                             f = ft;

@@ -5,7 +5,7 @@
 //! candidate whose walk ends on another branch is searched again from that branch; one whose
 //! walk snaps is refused. Allocation-free (the seed table is built beforehand).
 
-use super::ik::{nearest_seeds, Residual};
+use super::ik::{nearest_seeds, IkCache, Residual};
 use super::{IkOptions, IkResult, IkTarget, Joints, KinError, Model, PathOptions, SeedTable, Snap};
 
 /// Rounds of "walk the path, search again on the branch it ends on" per candidate.
@@ -226,6 +226,7 @@ impl Model {
     /// one continuation step away on the same branch (the cycle step is the path). The result's
     /// solution is that step's equilibrium. If the step leaves the branch, the answer is the
     /// current joints, not converged and not reachable (the motion then stops on divergence).
+    /// [`Model::inverse_warm_on_path_cached`] without a cache carried between calls.
     pub fn inverse_warm_on_path(
         &self,
         target: &IkTarget,
@@ -234,14 +235,48 @@ impl Model {
         options: &IkOptions,
         path: &PathOptions,
     ) -> Result<IkResult, KinError> {
-        let r = self.inverse(target, current, Some(theta), options)?;
+        let mut cache = IkCache::default();
+        self.inverse_warm_on_path_cached(target, current, theta, options, path, &mut cache)
+    }
+
+    /// [`Model::inverse_warm_on_path`] with the loop's [`IkCache`]: the solve starts with the
+    /// cached Jacobian when it serves and leaves the last one it took there. The answer's tip,
+    /// errors and `reachable` come from the continuation step's equilibrium, never from the
+    /// Jacobian. The continuation starts from the solve's own equilibrium at `current` (the
+    /// same solve from the same angles, done once).
+    pub fn inverse_warm_on_path_cached(
+        &self,
+        target: &IkTarget,
+        current: &Joints,
+        theta: &[f64],
+        options: &IkOptions,
+        path: &PathOptions,
+        cache: &mut IkCache,
+    ) -> Result<IkResult, KinError> {
+        let (mut r, mut start_eq) =
+            self.inverse_warm_cached(target, current, theta, options, cache)?;
+        if !r.reachable && options.restarts > 0 {
+            // As `inverse` does: spread starts (off the loop's options; their answers are
+            // checked along the path like any other).
+            r = self.inverse(target, current, Some(theta), options)?;
+            start_eq = None;
+        }
         let w = options.orientation_weight_mm_per_rad;
-        let out = self.follow_path(current, theta, &r.joints, path, false)?;
+        let out = match start_eq {
+            Some(first) => self.follow_path_from(current, first, &r.joints, path, false)?,
+            None => self.follow_path(current, theta, &r.joints, path, false)?,
+        };
         let (joints, solution, holds) = if out.holds() {
             (r.joints, out.solution, true)
         } else {
-            let here = self.follow_path(current, theta, current, path, false)?;
-            (*current, here.solution, false)
+            let here = match start_eq {
+                Some(first) => self.solution_from(first),
+                None => {
+                    self.follow_path(current, theta, current, path, false)?
+                        .solution
+                }
+            };
+            (*current, here, false)
         };
         let res = self.residual(target, &solution.tip, w);
         let ok = holds && reached(&res, options);
@@ -255,5 +290,142 @@ impl Model {
             roll_error_rad: res.roll_error,
             iterations: r.iterations,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use nalgebra::Vector3;
+
+    fn model() -> Model {
+        let text =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml"))
+                .unwrap();
+        let (config, _) = Config::from_toml_str(&text).unwrap();
+        Model::from_config(&config).unwrap()
+    }
+
+    /// The answer's tip, confirmed without the solver: the forward kinematics at the returned
+    /// joints (Newton from the answer's angles) and a continuation walk from the start.
+    fn confirm(m: &Model, start: &Joints, theta: &[f64], r: &IkResult, target: &IkTarget) {
+        let fk = m.forward(&r.joints, Some(r.solution.theta())).unwrap();
+        assert!((fk.position() - r.solution.position()).norm() < 1e-9);
+        let walk = m
+            .follow_path(start, theta, &r.joints, &PathOptions::default(), false)
+            .unwrap();
+        assert!(walk.holds());
+        assert!((walk.solution.position() - r.solution.position()).norm() < 1e-8);
+        if r.reachable {
+            assert!((fk.position() - target.position_mm).norm() <= 1e-7 + 1e-12);
+        }
+    }
+
+    #[test]
+    fn a_wrong_cached_jacobian_never_makes_a_wrong_answer() {
+        // The cache holds the Jacobian of a far configuration, labelled as the start's (so it
+        // passes the reuse test): the solve steps with it, finds its steps converge slowly or
+        // fail, takes a fresh one, and reaches the target; the reported tip is the
+        // equilibrium's at the returned joints, not the wrong Jacobian's prediction.
+        let m = model();
+        let q = Joints::new(&[-150.0, -110.0, -70.0], &[0.3, 1.9, -0.7]).unwrap();
+        let sol = m.forward(&q, None).unwrap();
+        let far = Joints::new(&[-190.0, -140.0, -100.0], &[-1.2, 0.2, 1.1]).unwrap();
+        let far_sol = m.forward(&far, None).unwrap();
+        let wrong = m.jacobian(&far, &far_sol).unwrap();
+        for d in [[0.01, 0.0, 0.0], [0.3, -0.2, 0.1], [-1.5, 2.0, 0.5]] {
+            let mut cache = IkCache::default();
+            cache.set_for_test(q, sol.equilibrium.theta_rad, wrong);
+            let target = IkTarget {
+                position_mm: sol.position() + Vector3::from(d),
+                direction: None,
+                roll_rad: None,
+            };
+            let options = IkOptions::control_loop();
+            let path = PathOptions::default();
+            let r = m
+                .inverse_warm_on_path_cached(&target, &q, sol.theta(), &options, &path, &mut cache)
+                .unwrap();
+            assert_eq!(cache.reused, 1, "{d:?}: the wrong Jacobian was used");
+            assert!(cache.taken >= 1, "{d:?}: no fresh Jacobian taken");
+            assert!(r.reachable, "{d:?}: {r:?}");
+            confirm(&m, &q, sol.theta(), &r, &target);
+            // The same solve without a cache agrees on reaching it.
+            let plain = m
+                .inverse_warm_on_path(&target, &q, sol.theta(), &options, &path)
+                .unwrap();
+            assert!(plain.reachable);
+        }
+    }
+
+    #[test]
+    fn a_target_jump_beyond_the_cache_still_reaches_the_target() {
+        // 30 cycles of 0.01 mm (the cache serves most of them), then a jump of 2 mm and one of
+        // 0.8 mm in another direction: the joints move farther than the cache's validity in
+        // one solve; every answer that says reachable is confirmed at its joints.
+        let m = model();
+        let mut q = Joints::new(&[-150.0, -110.0, -70.0], &[0.3, 1.9, -0.7]).unwrap();
+        let sol = m.forward(&q, None).unwrap();
+        let mut theta = sol.equilibrium.theta_rad;
+        let mut p = sol.position();
+        let options = IkOptions {
+            anchor: Some(q),
+            ..IkOptions::control_loop()
+        };
+        let path = PathOptions::default();
+        let mut cache = IkCache::default();
+        let steps = (0..30)
+            .map(|_| Vector3::new(0.01, 0.0, 0.0))
+            .chain([Vector3::new(0.0, 2.0, 0.0), Vector3::new(-0.5, 0.0, 0.6)]);
+        for (k, d) in steps.enumerate() {
+            p += d;
+            let target = IkTarget {
+                position_mm: p,
+                direction: None,
+                roll_rad: None,
+            };
+            let reused = cache.reused;
+            let r = m
+                .inverse_warm_on_path_cached(&target, &q, &theta[..3], &options, &path, &mut cache)
+                .unwrap();
+            confirm(&m, &q, &theta[..3], &r, &target);
+            if k < 30 {
+                assert!(r.reachable, "cycle {k}: {r:?}");
+            } else {
+                // The jumps start with the cached Jacobian and still get there.
+                assert_eq!(cache.reused, reused + 1, "jump {k}");
+                assert!(r.reachable, "jump {k}: {r:?}");
+            }
+            q = r.joints;
+            theta = r.solution.equilibrium.theta_rad;
+        }
+        assert!(cache.reused >= 25, "cache served {} of 32", cache.reused);
+        assert!(cache.taken < 10, "{} Jacobians in 32 solves", cache.taken);
+    }
+
+    #[test]
+    fn the_cache_does_not_serve_another_branch_or_far_joints() {
+        let m = model();
+        let q = Joints::new(&[-150.0, -110.0, -70.0], &[0.3, 1.9, -0.7]).unwrap();
+        let sol = m.forward(&q, None).unwrap();
+        let jac = m.jacobian(&q, &sol).unwrap();
+        let mut cache = IkCache::default();
+        let theta = sol.equilibrium.theta_rad;
+        cache.set_for_test(q, theta, jac);
+        assert!(cache.valid_for(&m, &q, &theta).is_some());
+        let mut other = theta;
+        other[1] += 0.2;
+        assert!(cache.valid_for(&m, &q, &other).is_none(), "another branch");
+        let mut moved = q;
+        moved.beta_mm[2] += 0.6;
+        assert!(cache.valid_for(&m, &moved, &theta).is_none(), "0.6 mm away");
+        let mut turned = q;
+        turned.alpha_rad[0] += 0.02; // 0.4 mm in the default metric (20 mm/rad)
+        assert!(cache.valid_for(&m, &turned, &theta).is_some());
+        turned.alpha_rad[0] += 0.01;
+        assert!(cache.valid_for(&m, &turned, &theta).is_none());
+        cache.clear();
+        assert!(cache.valid_for(&m, &q, &theta).is_none());
     }
 }

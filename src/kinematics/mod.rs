@@ -37,7 +37,7 @@ pub use branches::{BranchSearch, BranchSurvey};
 pub use config::{ModelConfig, TubeConfig};
 pub use energy::Equilibrium;
 pub use forward::{BackbonePoint, ForwardSolution};
-pub use ik::{IkOptions, IkResult, IkTarget, SeedTable, TargetError};
+pub use ik::{IkCache, IkOptions, IkResult, IkTarget, SeedTable, TargetError};
 pub use ik_path::PathIk;
 pub use jacobian::Jacobian;
 pub use joints::{Joints, LimitError};

@@ -134,9 +134,24 @@ impl Model {
     ) -> Result<PathOutcome, KinError> {
         self.check_shape(start)?;
         self.check_shape(end)?;
-        let n = self.n;
         let first =
             self.equilibrium_in(self.regions(start), &start.alpha_rad, Some(start_theta))?;
+        self.follow_path_from(start, first, end, options, through_snaps)
+    }
+
+    /// [`Model::follow_path`] with the start's equilibrium already solved (`first`: the one
+    /// at `start` from the angles the cannula is in, as `follow_path` would solve it).
+    pub(crate) fn follow_path_from(
+        &self,
+        start: &Joints,
+        first: Equilibrium,
+        end: &Joints,
+        options: &PathOptions,
+        through_snaps: bool,
+    ) -> Result<PathOutcome, KinError> {
+        self.check_shape(start)?;
+        self.check_shape(end)?;
+        let n = self.n;
         let mut cur = first;
         let mut cur_margin = min_eigenvalue(&cur.hessian, n);
         let mut min_margin = cur_margin;
