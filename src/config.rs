@@ -91,6 +91,14 @@ impl Model {
         config.ik.validate(n).map_err(KinError::Config)?;
         Model::new(&config.tubes, config.model)?.with_redundancy(config.ik.redundancy(n))
     }
+
+    /// The bench design of `config/default.toml`, for unit tests.
+    #[cfg(test)]
+    pub(crate) fn bench_for_tests() -> Model {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml");
+        let (config, _) = Config::load(path).expect("config/default.toml loads");
+        Model::from_config(&config).expect("config/default.toml's model builds")
+    }
 }
 
 impl Config {

@@ -524,16 +524,11 @@ impl Safety {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
     use crate::kinematics::IkTarget;
     use nalgebra::Vector3;
 
     fn model() -> Model {
-        let text =
-            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml"))
-                .unwrap();
-        let (config, _) = Config::from_toml_str(&text).unwrap();
-        Model::from_config(&config).unwrap()
+        Model::bench_for_tests()
     }
 
     fn start(model: &Model) -> (Joints, ForwardSolution) {

@@ -428,14 +428,9 @@ impl TipMotion {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
 
     fn model() -> Model {
-        let text =
-            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml"))
-                .unwrap();
-        let (config, _) = Config::from_toml_str(&text).unwrap();
-        Model::from_config(&config).unwrap()
+        Model::bench_for_tests()
     }
 
     fn rates(v_mm: f64, v_rad: f64) -> JointRateLimits {

@@ -296,15 +296,10 @@ impl Model {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
     use nalgebra::Vector3;
 
     fn model() -> Model {
-        let text =
-            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml"))
-                .unwrap();
-        let (config, _) = Config::from_toml_str(&text).unwrap();
-        Model::from_config(&config).unwrap()
+        Model::bench_for_tests()
     }
 
     /// The answer's tip, confirmed without the solver: the forward kinematics at the returned
