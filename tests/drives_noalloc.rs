@@ -20,12 +20,9 @@ fn the_counter_counts() {
     assert_the_counter_counts();
 }
 
-#[test]
-fn exchange_does_not_allocate() {
-    let bus = InprocBus::new("alloc");
-    let script = Arc::new(Script::default());
-    let ids = [1u8, 2, 3, 4, 5, 6];
-    let handle = spawn_slaves(bus.endpoint(), ids.to_vec(), script.clone());
+/// Six drives on `bus` brought up into CSP (2 ms cycle, drives' heartbeats watched, no master
+/// heartbeat).
+fn brought_up(bus: InprocBus, ids: &[u8]) -> DriveNetwork {
     let mut config = NetworkConfig::new(
         ids.iter().map(|&i| NodeId::new(i).unwrap()).collect(),
         Duration::from_millis(2),
@@ -35,6 +32,16 @@ fn exchange_does_not_allocate() {
     config.heartbeat_timeout = Duration::from_millis(200);
     let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
     net.bring_up().unwrap();
+    net
+}
+
+#[test]
+fn exchange_does_not_allocate() {
+    let bus = InprocBus::new("alloc");
+    let script = Arc::new(Script::default());
+    let ids = [1u8, 2, 3, 4, 5, 6];
+    let handle = spawn_slaves(bus.endpoint(), ids.to_vec(), script.clone());
+    let mut net = brought_up(bus, &ids);
 
     let mut targets = [0i32; 6];
     let mut frames_seen = 0;
@@ -72,16 +79,7 @@ fn the_cyclic_master_alone_does_not_allocate() {
     let handle = spawn_slaves(bus.endpoint(), ids.to_vec(), script.clone());
     // The master's side of the wire once the network (and its endpoint) is gone.
     let mut wire = bus.endpoint();
-    let mut config = NetworkConfig::new(
-        ids.iter().map(|&i| NodeId::new(i).unwrap()).collect(),
-        Duration::from_millis(2),
-    );
-    config.master_heartbeat = None;
-    config.drive_heartbeat = Duration::from_millis(20);
-    config.heartbeat_timeout = Duration::from_millis(200);
-    let mut net = DriveNetwork::new(Box::new(bus), config).unwrap();
-    net.bring_up().unwrap();
-    let mut master = net.into_cyclic();
+    let mut master = brought_up(bus, &ids).into_cyclic();
     // What the wire heard during bring-up is old.
     while let Ok(Some(_)) = wire.try_recv() {}
 
