@@ -15,7 +15,7 @@ use super::config::NodeConfig;
 use super::node::SimNode;
 use super::SimError;
 use crate::can::inproc::InprocBus;
-use crate::can::{Bus, CanError, Timestamp};
+use crate::can::{Bus, CanError, Received, Timestamp};
 use crate::canopen::nmt::NmtState;
 use crate::cia402::State;
 
@@ -145,14 +145,16 @@ impl SimRunner {
             // and fault on a master that never went silent (seen in the HIL guest: EMCY 0x8130
             // with no gap over 170 ms on the bus). One frame per turn, so what it answers goes
             // out at once, however long the backlog.
-            let received = match self.bus.recv_timeout(wait) {
-                Ok(r) => r,
+            // A recoverable bus error is logged and counts as nothing received.
+            let frame_or_nothing = |r: Result<Option<Received>, CanError>| match r {
+                Ok(r) => Ok(r),
                 Err(e) if e.is_recoverable() => {
                     tracing::warn!(error = %e, "simulator bus reported an error");
-                    None
+                    Ok(None)
                 }
-                Err(e) => return Err(bus_err(e)),
+                Err(e) => Err(bus_err(e)),
             };
+            let received = frame_or_nothing(self.bus.recv_timeout(wait))?;
             let now = Instant::now();
             // The nodes' time may pass to `now` only if nothing stamped before it waits: this
             // thread can be descheduled between the receive timing out and reading the clock
@@ -160,14 +162,9 @@ impl SimRunner {
             // consumers with the heartbeats of that gap still queued (EMCY 0x8130 with the
             // master's heartbeat regular on the bus, seen in the HIL guest). So look once more.
             let received = match received {
-                None if now.duration_since(last_tick) >= TICK => match self.bus.try_recv() {
-                    Ok(r) => r,
-                    Err(e) if e.is_recoverable() => {
-                        tracing::warn!(error = %e, "simulator bus reported an error");
-                        None
-                    }
-                    Err(e) => return Err(bus_err(e)),
-                },
+                None if now.duration_since(last_tick) >= TICK => {
+                    frame_or_nothing(self.bus.try_recv())?
+                }
                 r => r,
             };
             match received {
@@ -292,7 +289,7 @@ impl Drop for SimHandle {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::can::{Frame, Received};
+    use crate::can::Frame;
     use std::time::SystemTime;
 
     #[test]
