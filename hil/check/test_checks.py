@@ -196,17 +196,22 @@ class McapStateCheck(unittest.TestCase):
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
             return mcap_state.main(list(args)), err.getvalue()
 
+    def bus_log(self, lines):
+        """A candump-format log of `lines`, removed after the test."""
+        with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
+            f.write("\n".join(lines) + "\n")
+        self.addCleanup(os.unlink, f.name)
+        return f.name
+
     def test_one_message_per_cycle_passes(self):
         path = self.write(range(500))
         self.assertEqual(self.check(path, "--cycles", "500")[0], 0)
 
     def test_count_against_candump_syncs(self):
         path = self.write(range(50))
-        with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
-            f.write("\n".join(cycle_lines(1.0, 51)) + "\n")
-        self.addCleanup(os.unlink, f.name)
-        self.assertEqual(self.check(path, "--syncs", f.name)[0], 0)
-        status, err = self.check(path, "--syncs", f.name, "--tolerance", "0")
+        log = self.bus_log(cycle_lines(1.0, 51))
+        self.assertEqual(self.check(path, "--syncs", log)[0], 0)
+        status, err = self.check(path, "--syncs", log, "--tolerance", "0")
         self.assertEqual(status, 1)
         self.assertIn("50 /cannula/state messages but 51 SYNCs", err)
 
@@ -238,25 +243,21 @@ class McapStateCheck(unittest.TestCase):
         path = self.write(range(10))
         lines = [f"(0.{i:06d}) vcan0 080#" for i in range(5)]
         lines += [f"(1.{2000 * i:06d}) vcan0 080#" for i in range(10)]
-        with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
-            f.write("\n".join(lines) + "\n")
-        self.addCleanup(os.unlink, f.name)
-        status, err = self.check(path, "--syncs", f.name)
+        log = self.bus_log(lines)
+        status, err = self.check(path, "--syncs", log)
         self.assertIn("10 /cannula/state messages but 15 SYNCs", err)
-        self.assertEqual(self.check(path, "--syncs", f.name, "--since-first-state",
+        self.assertEqual(self.check(path, "--syncs", log, "--since-first-state",
                                     "--tolerance", "0")[0], 0)
 
     def test_syncs_after_the_last_state_are_left_out_when_asked(self):
-        # States at 1.000-1.009 s; 10 SYNCs among them, then 6 shutdown SYNCs after the last.
+        # States at 1.000-1.018 s; 10 SYNCs among them, then 6 shutdown SYNCs after the last.
         path = self.write(range(10))
         lines = [f"(1.{1000 * i:06d}) vcan0 080#" for i in range(10)]
         lines += [f"(2.{i:06d}) vcan0 080#" for i in range(6)]
-        with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
-            f.write("\n".join(lines) + "\n")
-        self.addCleanup(os.unlink, f.name)
+        log = self.bus_log(lines)
         self.assertIn("10 /cannula/state messages but 16 SYNCs",
-                      self.check(path, "--syncs", f.name, "--since-first-state")[1])
-        self.assertEqual(self.check(path, "--syncs", f.name, "--since-first-state",
+                      self.check(path, "--syncs", log, "--since-first-state")[1])
+        self.assertEqual(self.check(path, "--syncs", log, "--since-first-state",
                                     "--until-last-state", "--tolerance", "0")[0], 0)
 
     def test_log_time_going_back_is_caught(self):
